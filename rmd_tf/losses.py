@@ -1,0 +1,252 @@
+"""The self-supervised loss of RealMonoDepth (paper eq. 3-7), every term in float32.
+
+Per scale s and view k (target k, source the other view):
+
+    L = Σ_s Σ_k λ_ph L_ph + λ_ssim L_ssim + λ_gc L_gc + (λ_s / s) L_smooth
+
+Choices the paper leaves open, decided here:
+
+* Multi-scale: the relative depth of every scale is upsampled (bilinear) to
+  full resolution before the scale transform and the warp, as in Monodepth2,
+  so every scale is supervised by the full-resolution images. Smoothness is
+  taken on each scale's own D_rel against the image resized to that scale.
+* Masked means divide by the number of valid pixels (zero when none is valid).
+* SSIM: the loss map is (1 - SSIM) clipped to [0, 2], per eq. (4), not
+  Monodepth2's (1 - SSIM) / 2; it is masked like the L1 term.
+* Adaptive smoothness weight α(p) = exp(-c L_ph(p) / σ), σ = 1 / mean L_ph
+  (mean over valid pixels), held constant (stop-gradient): letting gradients
+  flow into α would reward a larger photometric error with less smoothing.
+* Sobel filters are divided by 8, so a unit ramp has gradient 1 and the edge
+  weight exp(-|∂I|) has the scale of the usual finite differences.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import tensorflow as tf
+
+from rmd_tf.geometry import check_image, check_pose, inverse_pose, warp
+from rmd_tf.model.scale import scale_transform
+
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+TERMS = ("photometric", "ssim", "smoothness", "geometric")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Loss weights; the defaults are the paper's ("Implementation Details")."""
+
+    photometric_weight: float = 0.15
+    ssim_weight: float = 0.85
+    geometric_weight: float = 0.1
+    smoothness_weight: float = 0.01  # λ_s = smoothness_weight / s
+    smoothness_c: float = 5.0
+    num_scales: int = 4
+    scale_transform: bool = True  # False: the "w/o ST" ablation, D = exp(D_rel)
+
+
+class LossOutput(NamedTuple):
+    """Result of `total_loss`.
+
+    Attributes:
+        total: weighted loss per sample [B].
+        terms: unweighted terms per sample [B], keyed "photometric", "ssim",
+            "smoothness", "geometric" (summed over scales and views) and
+            "<term>/scale<s>" (summed over views).
+        outputs: tensors for summaries: "depth1" (real depth of view 1 at full
+            resolution, scale 1), "reconstruction1" and "mask1".
+    """
+
+    total: tf.Tensor
+    terms: dict
+    outputs: dict
+
+
+# ------------------------------------------------------------------ helpers
+def masked_mean(values: tf.Tensor, mask: tf.Tensor) -> tf.Tensor:
+    """Mean of `values` [B, H, W, C] over pixels where `mask` [B, H, W, 1] is 1, per sample [B]."""
+    channels = tf.cast(tf.shape(values)[-1], values.dtype)
+    total = tf.reduce_sum(values * mask, axis=[1, 2, 3])
+    count = tf.reduce_sum(mask, axis=[1, 2, 3]) * channels
+    return tf.math.divide_no_nan(total, count)
+
+
+def _reflect_pad(x: tf.Tensor) -> tf.Tensor:
+    return tf.pad(x, [[0, 0], [1, 1], [1, 1], [0, 0]], mode="REFLECT")
+
+
+def _box3(x: tf.Tensor) -> tf.Tensor:
+    return tf.nn.avg_pool2d(_reflect_pad(x), 3, 1, "VALID")
+
+
+def ssim(x: tf.Tensor, y: tf.Tensor) -> tf.Tensor:
+    """SSIM map [B, H, W, C] on 3x3 patches (average pooling, reflect padding)."""
+    mu_x, mu_y = _box3(x), _box3(y)
+    sigma_x = _box3(x * x) - mu_x * mu_x
+    sigma_y = _box3(y * y) - mu_y * mu_y
+    sigma_xy = _box3(x * y) - mu_x * mu_y
+    numerator = (2.0 * mu_x * mu_y + SSIM_C1) * (2.0 * sigma_xy + SSIM_C2)
+    denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return numerator / denominator
+
+
+def sobel_gradients(x: tf.Tensor) -> tuple[tf.Tensor, tf.Tensor]:
+    """Sobel derivatives (∂x, ∂y) of every channel of x [B, H, W, C], divided by 8."""
+    kx = tf.constant([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], x.dtype) / 8.0
+    kernels = tf.stack([kx, tf.transpose(kx)], -1)[:, :, None, :]  # [3, 3, 1, 2]
+    channels = tf.shape(x)[-1]
+    kernels = tf.tile(kernels, [1, 1, channels, 1])  # depthwise: 2 outputs per channel
+    grads = tf.nn.depthwise_conv2d(_reflect_pad(x), kernels, [1, 1, 1, 1], "VALID")
+    return grads[..., 0::2], grads[..., 1::2]
+
+
+# -------------------------------------------------------------------- terms
+def photometric_map(target: tf.Tensor, reconstructed: tf.Tensor, mask: tf.Tensor) -> tf.Tensor:
+    """L_k,ph(p) = |I_k(p) - I'_k(p)| M_k(p), mean over channels [B, H, W, 1] (eq. 3)."""
+    return tf.reduce_mean(tf.abs(target - reconstructed), -1, keepdims=True) * mask
+
+
+def ssim_loss(target: tf.Tensor, reconstructed: tf.Tensor, mask: tf.Tensor) -> tf.Tensor:
+    """Masked mean of 1 - SSIM per sample [B] (eq. 4)."""
+    dissimilarity = tf.clip_by_value(1.0 - ssim(target, reconstructed), 0.0, 2.0)
+    return masked_mean(dissimilarity, mask)
+
+
+def adaptive_weight(photometric: tf.Tensor, mask: tf.Tensor, c: float) -> tf.Tensor:
+    """α(p) = exp(-c L_ph(p) / σ), σ = 1 / mean L_ph, as a constant [B, H, W, 1]."""
+    mean_residual = masked_mean(photometric, mask)[:, None, None, None]
+    return tf.stop_gradient(tf.exp(-c * photometric * mean_residual))
+
+
+def smoothness_loss(relative_depth: tf.Tensor, image: tf.Tensor, alpha: tf.Tensor) -> tf.Tensor:
+    """Edge-aware Sobel smoothness of D_rel weighted by α, mean per sample [B] (eq. 5).
+
+    All three arguments share one resolution: D_rel [B, h, w, 1], image [B, h, w, 3],
+    α [B, h, w, 1].
+    """
+    depth_dx, depth_dy = sobel_gradients(relative_depth)
+    image_dx, image_dy = sobel_gradients(image)
+    weight_x = tf.exp(-tf.reduce_mean(tf.abs(image_dx), -1, keepdims=True))
+    weight_y = tf.exp(-tf.reduce_mean(tf.abs(image_dy), -1, keepdims=True))
+    smooth = alpha * (tf.abs(depth_dx) * weight_x + tf.abs(depth_dy) * weight_y)
+    return tf.reduce_mean(smooth, axis=[1, 2, 3])
+
+
+def geometric_consistency_loss(
+    projected_depth: tf.Tensor, sampled_depth: tf.Tensor, mask: tf.Tensor
+) -> tf.Tensor:
+    """Masked mean of |D - D'| / (D + D') per sample [B] (eq. 7, Bian et al.)."""
+    denominator = projected_depth + sampled_depth
+    usable = (mask > 0.0) & (denominator > 0.0)
+    safe = tf.where(usable, denominator, tf.ones_like(denominator))
+    difference = tf.where(usable, tf.abs(projected_depth - sampled_depth) / safe, 0.0)
+    return masked_mean(difference, tf.cast(usable, mask.dtype))
+
+
+# ------------------------------------------------------------------- totals
+def view_loss(
+    target_image: tf.Tensor,
+    source_image: tf.Tensor,
+    target_depth: tf.Tensor,
+    source_depth: tf.Tensor,
+    K_target: tf.Tensor,
+    K_source: tf.Tensor,
+    T_source_from_target: tf.Tensor,
+    config: LossConfig = LossConfig(),
+) -> tuple[dict, object]:
+    """Photometric, SSIM and geometric terms [B] for one direction, and the warp result.
+
+    Depths are real depths [B, H, W, 1] at the resolution of the images.
+    """
+    warped = warp(target_depth, source_image, K_target, K_source, T_source_from_target, source_depth)
+    photometric = photometric_map(target_image, warped.image, warped.mask)
+    terms = {
+        "photometric": masked_mean(photometric, warped.mask),
+        "ssim": ssim_loss(target_image, warped.image, warped.mask),
+        "geometric": geometric_consistency_loss(
+            warped.projected_depth, warped.sampled_depth, warped.mask
+        ),
+    }
+    return terms, (warped, photometric)
+
+
+def _upsample_to(x: tf.Tensor, like: tf.Tensor) -> tf.Tensor:
+    return tf.image.resize(x, tf.shape(like)[1:3], method="bilinear")
+
+
+def _downsample(x: tf.Tensor, factor: int) -> tf.Tensor:
+    """Area downsampling by an integer factor (average pooling: XLA has no ResizeArea)."""
+    return x if factor == 1 else tf.nn.avg_pool2d(x, factor, factor, "VALID")
+
+
+def total_loss(
+    image1,
+    image2,
+    relative_depths1,
+    relative_depths2,
+    K1,
+    K2,
+    T_2_from_1,
+    median_depth1=None,
+    median_depth2=None,
+    config: LossConfig = LossConfig(),
+) -> LossOutput:
+    """The full multi-scale loss of one batch of view pairs (paper eq. 8).
+
+    Args:
+        image1, image2: the un-jittered views [B, H, W, 3] in [0, 1].
+        relative_depths1, relative_depths2: D_rel of each view, a list of
+            [B, H/s, W/s, 1] for s = 1, 2, 4, 8 (the network's outputs).
+        K1, K2: full-resolution intrinsics [B, 3, 3].
+        T_2_from_1: pose [B, 4, 4] from camera 1 to camera 2.
+        median_depth1, median_depth2: μ of each view [B] (unused without the
+            scale transform).
+        config: loss weights and options.
+    """
+    image1 = tf.cast(check_image("image1", image1, 3), tf.float32)
+    image2 = tf.cast(check_image("image2", image2, 3), tf.float32)
+    T_2_from_1 = tf.cast(check_pose("T_2_from_1", T_2_from_1), tf.float32)
+    T_1_from_2 = inverse_pose(T_2_from_1)
+    views = (
+        (image1, image2, relative_depths1, median_depth1, K1, K2, T_2_from_1),
+        (image2, image1, relative_depths2, median_depth2, K2, K1, T_1_from_2),
+    )
+    batch = tf.shape(image1)[0]
+    terms = {name: tf.zeros([batch]) for name in TERMS}
+    total = tf.zeros([batch])
+    outputs = {}
+    for scale_index in range(config.num_scales):
+        factor = 2**scale_index
+        full = []
+        for image, _, rel, median, *_ in views:
+            rel_full = _upsample_to(tf.cast(rel[scale_index], tf.float32), image)
+            full.append(scale_transform(rel_full, median, config.scale_transform))
+        scale_terms = {name: tf.zeros([batch]) for name in TERMS}
+        for k, (target, source, rel, _, K_t, K_s, T) in enumerate(views):
+            direction, (warped, photometric) = view_loss(
+                target, source, full[k], full[1 - k], K_t, K_s, T, config
+            )
+            rel_s = tf.cast(rel[scale_index], tf.float32)
+            alpha = adaptive_weight(photometric, warped.mask, config.smoothness_c)
+            direction["smoothness"] = smoothness_loss(
+                rel_s,
+                _downsample(target, factor),
+                _downsample(alpha, factor),
+            )
+            for name in TERMS:
+                scale_terms[name] += direction[name]
+            if scale_index == 0 and k == 0:
+                outputs = {"depth1": full[0], "reconstruction1": warped.image, "mask1": warped.mask}
+        total += (
+            config.photometric_weight * scale_terms["photometric"]
+            + config.ssim_weight * scale_terms["ssim"]
+            + config.geometric_weight * scale_terms["geometric"]
+            + (config.smoothness_weight / factor) * scale_terms["smoothness"]
+        )
+        for name in TERMS:
+            terms[name] += scale_terms[name]
+            terms[f"{name}/scale{factor}"] = scale_terms[name]
+    return LossOutput(total, terms, outputs)

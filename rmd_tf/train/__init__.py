@@ -1,0 +1,1 @@
+"""Training: the train step, the LR schedule, the absl-driven loop."""

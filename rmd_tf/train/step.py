@@ -1,0 +1,131 @@
+"""One training step: both views through the shared network, the loss, the Adam update.
+
+A batch is a dict of tensors:
+
+    image1, image2          [B, H, W, 3] float32 in [0, 1] (un-jittered, for the loss)
+    network_image1/2        optional [B, H, W, 3]: colour-jittered inputs for the network only
+    K1, K2                  [B, 3, 3]
+    T_2_from_1              [B, 4, 4]
+    median_depth1/2         [B] (μ of each view)
+"""
+
+from __future__ import annotations
+
+import keras
+import tensorflow as tf
+
+from rmd_tf.losses import LossConfig, LossOutput, total_loss
+
+REQUIRED_KEYS = ("image1", "image2", "K1", "K2", "T_2_from_1", "median_depth1", "median_depth2")
+
+
+def check_batch(batch: dict) -> None:
+    """Raises KeyError naming every missing batch key."""
+    missing = [key for key in REQUIRED_KEYS if key not in batch]
+    if missing:
+        raise KeyError(f"batch is missing {missing}; a batch needs {list(REQUIRED_KEYS)}")
+
+
+def predict_relative_depths(model: keras.Model, batch: dict, training: bool):
+    """Runs both views through the network in one call (shared weights, shared BN batch).
+
+    Returns:
+        Two lists of relative depths [B, H/s, W/s, 1], s = 1, 2, 4, 8: view 1, view 2.
+    """
+    first = batch.get("network_image1", batch["image1"])
+    second = batch.get("network_image2", batch["image2"])
+    size = tf.shape(first)[0]
+    outputs = model(tf.concat([first, second], 0), training=training)
+    return [o[:size] for o in outputs], [o[size:] for o in outputs]
+
+
+def compute_loss(model: keras.Model, batch: dict, config: LossConfig, training: bool) -> LossOutput:
+    """The network's relative depths and the full loss of `batch`."""
+    relative1, relative2 = predict_relative_depths(model, batch, training)
+    return total_loss(
+        batch["image1"],
+        batch["image2"],
+        relative1,
+        relative2,
+        batch["K1"],
+        batch["K2"],
+        batch["T_2_from_1"],
+        batch["median_depth1"],
+        batch["median_depth2"],
+        config,
+    )
+
+
+def _all_finite(tensors) -> tf.Tensor:
+    checks = [tf.reduce_all(tf.math.is_finite(t)) for t in tensors if t is not None]
+    return tf.reduce_all(tf.stack(checks))
+
+
+class TrainStep:
+    """A compiled training step; a non-finite loss or gradient leaves every variable untouched.
+
+    Args:
+        model: Relative DepthNet.
+        optimizer: a Keras optimizer (a LossScaleOptimizer under mixed_float16).
+        config: loss weights.
+        global_batch_size: pairs per step over all replicas; the per-sample
+            loss is summed and divided by it (tf.distribute convention). None:
+            the mean over the local batch.
+        jit_compile: compile the step with XLA.
+    """
+
+    def __init__(
+        self,
+        model: keras.Model,
+        optimizer: keras.optimizers.Optimizer,
+        config: LossConfig = LossConfig(),
+        global_batch_size: int | None = None,
+        jit_compile: bool = False,
+    ):
+        self.model = model
+        self.optimizer = optimizer
+        self.config = config
+        self.global_batch_size = global_batch_size
+        optimizer.build(model.trainable_variables)
+        self._step = tf.function(self._train_step, jit_compile=jit_compile)
+
+    def __call__(self, batch: dict) -> dict:
+        """Runs one step; returns "loss", each term's batch mean and "finite" (bool)."""
+        check_batch(batch)
+        return self._step(batch)
+
+    def _reduce(self, per_sample: tf.Tensor) -> tf.Tensor:
+        if self.global_batch_size is None:
+            return tf.reduce_mean(per_sample)
+        return tf.nn.compute_average_loss(per_sample, global_batch_size=self.global_batch_size)
+
+    def _train_step(self, batch: dict) -> dict:
+        model, optimizer = self.model, self.optimizer
+        # Batch-norm statistics are updated in the forward pass; keep the old
+        # values so that a non-finite step can put them back.
+        saved_state = [tf.identity(v.value) for v in model.non_trainable_variables]
+        with tf.GradientTape() as tape:
+            result = compute_loss(model, batch, self.config, training=True)
+            loss = self._reduce(result.total)
+            scaled = optimizer.scale_loss(loss) if hasattr(optimizer, "scale_loss") else loss
+        variables = model.trainable_variables
+        gradients = tape.gradient(scaled, variables)
+        loss_scaled = isinstance(optimizer, keras.optimizers.LossScaleOptimizer)
+        # With loss scaling an overflowing gradient is normal: the optimizer
+        # lowers the scale and skips that update itself.
+        finite = tf.math.is_finite(loss) if loss_scaled else _all_finite([loss, *gradients])
+
+        def apply():
+            optimizer.apply(gradients, variables)
+            return tf.constant(True)
+
+        def restore():
+            for variable, value in zip(model.non_trainable_variables, saved_state):
+                variable.assign(value)
+            return tf.constant(False)
+
+        applied = tf.cond(finite, apply, restore)
+        logs = {name: self._reduce(value) for name, value in result.terms.items()}
+        logs["loss"] = loss
+        logs["finite"] = applied
+        return logs

@@ -1,0 +1,43 @@
+"""Installs rmd_tf (RealMonoDepth in TensorFlow 2) and its preprocessing tools.
+
+TensorFlow itself comes from an extra so that CPU and GPU users never get two
+TensorFlow distributions shadowing each other:
+
+    pip install ".[cpu]"        # tensorflow-cpu 2.21
+    pip install ".[gpu]"        # tensorflow[and-cuda] 2.21 (Linux, NVIDIA)
+    pip install ".[cpu,test]"   # plus the test tools
+"""
+
+from setuptools import find_packages, setup
+
+TENSORFLOW = ">=2.21,<2.22"
+
+setup(
+    name="rmd_tf",
+    version="0.1.0",
+    description=(
+        "RealMonoDepth: self-supervised monocular depth across scenes with "
+        "different depth ranges, in TensorFlow 2"
+    ),
+    long_description=open("README.md", encoding="utf-8").read(),
+    long_description_content_type="text/markdown",
+    python_requires=">=3.10",
+    packages=find_packages(include=["rmd_tf", "rmd_tf.*", "preprocess", "preprocess.*"]),
+    install_requires=[
+        "numpy>=2,<3",
+        "absl-py>=2",
+        "opencv-python-headless>=4.8",
+        "pycolmap>=4.2,<4.3",
+        "scikit-image>=0.22",
+    ],
+    extras_require={
+        "cpu": ["tensorflow-cpu" + TENSORFLOW],
+        "gpu": ["tensorflow[and-cuda]" + TENSORFLOW],
+        "test": ["pytest>=8", "hypothesis>=6"],
+    },
+    entry_points={
+        "console_scripts": [
+            "rmd-demo=rmd_tf.demo:run",
+        ],
+    },
+)

@@ -1,0 +1,202 @@
+"""Each loss term against references and its edge cases (no NaN, no Inf)."""
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from rmd_tf import geometry, losses
+
+H, W = 32, 48
+K = np.array([[40.0, 0.0, 23.5], [0.0, 40.0, 15.5], [0.0, 0.0, 1.0]])
+
+
+def numpy_ssim(x, y):
+    def box(a):
+        padded = np.pad(a, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
+        out = np.zeros_like(a)
+        for dy in range(3):
+            for dx in range(3):
+                out += padded[:, dy : dy + a.shape[1], dx : dx + a.shape[2]]
+        return out / 9.0
+
+    mx, my = box(x), box(y)
+    sx, sy, sxy = box(x * x) - mx**2, box(y * y) - my**2, box(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sx + sy + c2))
+
+
+def test_ssim_is_one_for_identical_images_and_matches_numpy(rng):
+    x = rng.random((2, 9, 11, 3))
+    y = np.clip(x + rng.normal(0, 0.1, x.shape), 0, 1)
+    np.testing.assert_allclose(losses.ssim(tf.constant(x), tf.constant(x)).numpy(), 1.0, atol=1e-6)
+    np.testing.assert_allclose(losses.ssim(tf.constant(x), tf.constant(y)).numpy(), numpy_ssim(x, y), atol=1e-6)
+    mask = np.ones((2, 9, 11, 1))
+    assert losses.ssim_loss(tf.constant(x), tf.constant(x), mask).numpy() == pytest.approx([0, 0], abs=1e-6)
+
+
+def test_sobel_gives_unit_gradient_on_a_unit_ramp():
+    ramp = np.tile(np.arange(W, dtype=np.float32), (1, H, 1))[..., None]
+    dx, dy = losses.sobel_gradients(tf.constant(ramp))
+    np.testing.assert_allclose(dx.numpy()[:, :, 1:-1], 1.0, atol=1e-6)
+    np.testing.assert_allclose(dy.numpy(), 0.0, atol=1e-6)
+
+
+def test_masked_mean_counts_only_valid_pixels_and_survives_an_empty_mask():
+    values = np.arange(8, dtype=np.float32).reshape(2, 2, 2, 1)
+    mask = np.array([[[[1], [0]], [[0], [1]]], [[[0], [0]], [[0], [0]]]], np.float32)
+    np.testing.assert_allclose(losses.masked_mean(values, mask).numpy(), [1.5, 0.0])
+
+
+def test_adaptive_weight_follows_the_formula_and_is_constant():
+    photometric = tf.constant(np.array([0.0, 0.1, 0.3, 0.0], np.float32).reshape(1, 2, 2, 1))
+    mask = tf.constant(np.array([1, 1, 1, 0], np.float32).reshape(1, 2, 2, 1))
+    with tf.GradientTape() as tape:
+        tape.watch(photometric)
+        alpha = losses.adaptive_weight(photometric, mask, c=5.0)
+    mean = (0.0 + 0.1 + 0.3) / 3  # σ = 1 / mean over valid pixels
+    np.testing.assert_allclose(alpha.numpy().ravel(), np.exp(-5.0 * np.array([0, 0.1, 0.3, 0]) * mean), rtol=1e-6)
+    assert tape.gradient(alpha, photometric) is None
+
+
+def test_smoothness_is_zero_for_constant_depth_and_weaker_across_image_edges():
+    image = np.zeros((1, H, W, 3), np.float32)
+    image[:, :, W // 2 :] = 1.0
+    alpha = np.ones((1, H, W, 1), np.float32)
+    flat = losses.smoothness_loss(np.full((1, H, W, 1), 3.0, np.float32), image, alpha)
+    assert flat.numpy()[0] == pytest.approx(0.0, abs=1e-7)
+    step = np.zeros((1, H, W, 1), np.float32)
+    step[:, :, W // 2 :] = 1.0
+    at_edge = losses.smoothness_loss(step, image, alpha).numpy()[0]
+    no_edge = losses.smoothness_loss(step, np.zeros_like(image), alpha).numpy()[0]
+    assert 0 < at_edge < no_edge
+
+
+def plane_depth(K, n, d):
+    """z-depth of the plane n . X = d seen from a camera with intrinsics K."""
+    grid = geometry.pixel_grid(H, W, tf.float64).numpy()
+    rays = np.concatenate([grid, np.ones((H, W, 1))], -1) @ np.linalg.inv(K).T
+    return (d / (rays @ n))[None, ..., None]
+
+
+def test_geometric_consistency_is_zero_on_a_plane_and_grows_when_perturbed():
+    normal1, offset1 = np.array([0.1, -0.2, 1.0]), 5.0
+    rotation = tf.linalg.expm(tf.constant([[0.0, -0.04, 0.03], [0.04, 0.0, -0.02], [-0.03, 0.02, 0.0]], tf.float64))
+    T_2_from_1 = geometry.pose_matrix(rotation.numpy(), [0.3, 0.1, -0.2])
+    # The plane in camera 2: n2 = R n1, d2 = d1 + n2 . t.
+    normal2 = T_2_from_1[:3, :3] @ normal1
+    offset2 = offset1 + normal2 @ T_2_from_1[:3, 3]
+    depth1, depth2 = plane_depth(K, normal1, offset1), plane_depth(K, normal2, offset2)
+
+    def gc(d2):
+        result = geometry.warp(depth1, np.zeros((1, H, W, 1)), K[None], K[None], T_2_from_1[None], d2)
+        assert result.mask.numpy().mean() > 0.5
+        return losses.geometric_consistency_loss(result.projected_depth, result.sampled_depth, result.mask)
+
+    assert gc(depth2).numpy()[0] < 1e-4
+    assert gc(depth2 * 1.1).numpy()[0] == pytest.approx(0.1 / 2.1, rel=0.05)
+
+
+def loss_inputs(rng, relative=0.0, median=3.0, image=None, pose=None, batch=2):
+    image1 = rng.random((batch, H, W, 3), np.float32) if image is None else image
+    image2 = np.roll(image1, 2, axis=2)
+    relative_depths = [
+        tf.Variable(np.full((batch, H // s, W // s, 1), relative, np.float32)) for s in (1, 2, 4, 8)
+    ]
+    T = geometry.pose_matrix(np.eye(3), [-0.1, 0.0, 0.0]) if pose is None else pose
+    return dict(
+        image1=image1,
+        image2=image2,
+        relative_depths1=relative_depths,
+        relative_depths2=[tf.Variable(v) for v in relative_depths],
+        K1=np.repeat(K[None], batch, 0).astype(np.float32),
+        K2=np.repeat(K[None], batch, 0).astype(np.float32),
+        T_2_from_1=np.repeat(T[None], batch, 0).astype(np.float32),
+        median_depth1=np.full(batch, median, np.float32),
+        median_depth2=np.full(batch, median, np.float32),
+    )
+
+
+def total_and_gradients(inputs, config=losses.LossConfig()):
+    with tf.GradientTape() as tape:
+        result = losses.total_loss(**inputs, config=config)
+        loss = tf.reduce_mean(result.total)
+    variables = inputs["relative_depths1"] + inputs["relative_depths2"]
+    return result, tape.gradient(loss, variables)
+
+
+def assert_all_finite(result, gradients):
+    assert np.all(np.isfinite(result.total.numpy()))
+    for value in result.terms.values():
+        assert np.all(np.isfinite(value.numpy()))
+    for gradient in gradients:
+        assert gradient is not None and np.all(np.isfinite(gradient.numpy()))
+
+
+def test_total_is_the_weighted_sum_of_the_terms(rng):
+    config = losses.LossConfig()
+    result, _ = total_and_gradients(loss_inputs(rng))
+    expected = sum(
+        config.photometric_weight * result.terms[f"photometric/scale{s}"]
+        + config.ssim_weight * result.terms[f"ssim/scale{s}"]
+        + config.geometric_weight * result.terms[f"geometric/scale{s}"]
+        + config.smoothness_weight / s * result.terms[f"smoothness/scale{s}"]
+        for s in (1, 2, 4, 8)
+    )
+    np.testing.assert_allclose(result.total.numpy(), expected.numpy(), rtol=1e-5)
+    for term in losses.TERMS:
+        per_scale = sum(result.terms[f"{term}/scale{s}"] for s in (1, 2, 4, 8))
+        np.testing.assert_allclose(result.terms[term].numpy(), per_scale.numpy(), rtol=1e-5)
+
+
+def test_the_right_depth_lowers_the_loss(rng):
+    """image2 is image1 shifted by 2 px: f t / z = 2 at z = 40 * 0.1 / 2 = 2 m."""
+    photometric = {}
+    for depth in (1.0, 2.0, 4.0):
+        inputs = loss_inputs(rng, relative=np.log(depth / 3.0))
+        inputs["image1"] = inputs["image1"][:1].repeat(2, 0)
+        inputs["image2"] = np.roll(inputs["image1"], -2, axis=2)
+        result = losses.total_loss(**inputs)
+        photometric[depth] = result.terms["photometric/scale1"].numpy()[0]
+    assert photometric[2.0] < 0.2 * min(photometric[1.0], photometric[4.0])
+
+
+def test_finite_for_depth_near_zero(rng):
+    assert_all_finite(*total_and_gradients(loss_inputs(rng, relative=-19.0, median=1e-3)))
+
+
+def test_finite_for_an_all_invalid_mask(rng):
+    # The cameras are 1 km apart sideways: every projection lands far outside, both ways.
+    pose = geometry.pose_matrix(np.eye(3), [1000.0, 0.0, 0.0])
+    result, gradients = total_and_gradients(loss_inputs(rng, pose=pose))
+    assert_all_finite(result, gradients)
+    assert result.terms["photometric"].numpy() == pytest.approx([0.0, 0.0])
+
+
+def test_finite_for_constant_images(rng):
+    image = np.full((2, H, W, 3), 0.5, np.float32)
+    assert_all_finite(*total_and_gradients(loss_inputs(rng, image=image)))
+
+
+def test_ablation_ignores_the_median(rng):
+    config = losses.LossConfig(scale_transform=False)
+    first = losses.total_loss(**loss_inputs(rng, median=3.0), config=config).total.numpy()
+    second = losses.total_loss(**loss_inputs(np.random.default_rng(1234), median=50.0), config=config).total.numpy()
+    rng_again = np.random.default_rng(1234)
+    third = losses.total_loss(**loss_inputs(rng_again, median=3.0), config=config).total.numpy()
+    np.testing.assert_allclose(second, third, rtol=1e-6)
+    assert first.shape == (2,)
+
+
+def test_bad_input_names_the_argument(rng):
+    inputs = loss_inputs(rng)
+    inputs["image1"] = inputs["image1"][0]
+    with pytest.raises(ValueError, match="image1"):
+        losses.total_loss(**inputs)
+    inputs = loss_inputs(rng)
+    inputs["T_2_from_1"] = np.full_like(inputs["T_2_from_1"], np.nan)
+    with pytest.raises(ValueError, match="T_2_from_1"):
+        losses.total_loss(**inputs)
+    inputs = loss_inputs(rng)
+    inputs["median_depth1"] = np.zeros(2, np.float32)
+    with pytest.raises(ValueError, match="median_depth"):
+        losses.total_loss(**inputs)

@@ -1,0 +1,76 @@
+"""One full training step (forward, all losses, gradients, Adam) under XLA at 64x128."""
+
+import keras
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from rmd_tf import geometry
+from rmd_tf.model import build_relative_depthnet
+from rmd_tf.train.step import TrainStep
+
+B, H, W = 2, 64, 128
+
+
+def make_batch(rng, median=3.0):
+    K = np.array([[60.0, 0.0, 63.5], [0.0, 60.0, 31.5], [0.0, 0.0, 1.0]], np.float32)
+    T = geometry.pose_matrix(np.eye(3), [-0.2, 0.0, 0.0]).astype(np.float32)
+    image1 = rng.random((B, H, W, 3), np.float32)
+    batch = {
+        "image1": image1,
+        "image2": np.roll(image1, -4, axis=2),
+        "K1": np.repeat(K[None], B, 0),
+        "K2": np.repeat(K[None], B, 0),
+        "T_2_from_1": np.repeat(T[None], B, 0),
+        "median_depth1": np.full(B, median, np.float32),
+        "median_depth2": np.full(B, median, np.float32),
+    }
+    return {key: tf.constant(value) for key, value in batch.items()}
+
+
+def snapshot(variables):
+    return [np.array(v.numpy()) for v in variables]
+
+
+@pytest.fixture(scope="module")
+def compiled_step():
+    keras.utils.set_random_seed(3)
+    model = build_relative_depthnet()
+    return TrainStep(model, keras.optimizers.Adam(1e-4), jit_compile=True)
+
+
+def test_one_xla_step_updates_the_weights(compiled_step, rng):
+    model = compiled_step.model
+    before = snapshot(model.trainable_variables)
+    logs = compiled_step(make_batch(rng))
+    assert bool(logs["finite"])
+    assert np.isfinite(logs["loss"].numpy())
+    for name in ("photometric", "ssim", "smoothness", "geometric"):
+        assert np.isfinite(logs[name].numpy()) and logs[name].numpy() > 0
+    after = snapshot(model.trainable_variables)
+    changed = sum(not np.array_equal(a, b) for a, b in zip(before, after))
+    assert changed == len(before)
+    assert int(compiled_step.optimizer.iterations.numpy()) == 1
+
+
+def test_a_non_finite_step_changes_nothing(compiled_step, rng):
+    model = compiled_step.model
+    compiled_step(make_batch(rng))
+    trainable = snapshot(model.trainable_variables)
+    statistics = snapshot(model.non_trainable_variables)
+    iterations = int(compiled_step.optimizer.iterations.numpy())
+    # A NaN μ slipped past validation: the loss is NaN.
+    logs = compiled_step(make_batch(rng, median=np.nan))
+    assert not bool(logs["finite"])
+    for before, variable in zip(trainable, model.trainable_variables):
+        np.testing.assert_array_equal(before, variable.numpy())
+    for before, variable in zip(statistics, model.non_trainable_variables):
+        np.testing.assert_array_equal(before, variable.numpy())
+    assert int(compiled_step.optimizer.iterations.numpy()) == iterations
+
+
+def test_missing_batch_keys_are_named(compiled_step, rng):
+    batch = make_batch(rng)
+    del batch["K2"], batch["median_depth1"]
+    with pytest.raises(KeyError, match="K2.*median_depth1"):
+        compiled_step(batch)
