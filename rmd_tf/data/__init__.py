@@ -1,0 +1,1 @@
+"""Data: the manifest of view pairs, the tf.data pipeline, augmentation and demo data."""
