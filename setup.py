@@ -38,6 +38,10 @@ setup(
     entry_points={
         "console_scripts": [
             "rmd-demo=rmd_tf.demo:run",
+            "rmd-validate-manifest=rmd_tf.data.manifest:run",
+            "rmd-sfm=preprocess.sfm:run",
+            "rmd-kitti=preprocess.kitti:run",
+            "rmd-mannequin=preprocess.mannequin:run",
         ],
     },
 )

@@ -1,0 +1,1 @@
+"""Preprocessing: turns raw data sets (KITTI raw, Mannequin Challenge, COLMAP models) into manifests."""

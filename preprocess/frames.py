@@ -1,0 +1,121 @@
+"""Frames of a scene: image folders and videos, copied into the workspace at a working size."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rmd_tf.errors import FormatError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
+
+
+def is_video(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES
+
+
+def image_files(folder: Path) -> list[Path]:
+    """The images directly inside `folder`, sorted by name."""
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def find_scenes(input_dir: Path) -> dict[str, Path]:
+    """Scene name -> folder of frames or video file.
+
+    Each sub-folder holding images and each video file is a scene; a folder
+    that holds images itself is one scene named after it.
+    """
+    if not input_dir.is_dir():
+        raise FormatError(f"{input_dir}: input folder does not exist")
+    if image_files(input_dir):
+        return {input_dir.name: input_dir}
+    scenes = {}
+    for entry in sorted(input_dir.iterdir()):
+        if entry.is_dir() and image_files(entry):
+            scenes[entry.name] = entry
+        elif is_video(entry):
+            scenes[entry.stem] = entry
+    return scenes
+
+
+def working_scale(width: int, height: int, max_size: int) -> float:
+    """Factor that brings the longer side to at most `max_size` (1 when it already is; 0: keep)."""
+    if max_size <= 0:
+        return 1.0
+    return min(1.0, max_size / max(width, height))
+
+
+def _resize(image: np.ndarray, scale: float) -> np.ndarray:
+    if scale == 1.0:
+        return image
+    size = (round(image.shape[1] * scale), round(image.shape[0] * scale))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def _read_image(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FormatError(f"{path}: not a readable image")
+    return image
+
+
+def video_frames(path: Path, fps: float):
+    """Yields (index, BGR frame) of `path` sampled at about `fps` frames per second."""
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        raise FormatError(f"{path}: cannot open the video")
+    native = capture.get(cv2.CAP_PROP_FPS) or fps
+    step = max(1, round(native / fps)) if fps > 0 else 1
+    index = 0
+    try:
+        while True:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            if index % step == 0:
+                yield index, frame
+            index += 1
+    finally:
+        capture.release()
+    if index == 0:
+        raise FormatError(f"{path}: the video has no readable frames")
+
+
+def copy_frames(source: Path, destination: Path, max_size: int, fps: float) -> tuple[list[str], float]:
+    """Writes the scene's frames into `destination`, scaled to the working size.
+
+    Image files that need no scaling are copied byte for byte under their own
+    names (an imported COLMAP model refers to them by name); everything else is
+    written as PNG.
+
+    Returns:
+        The written file names in order, and the scale factor applied (the same
+        for every frame; the first frame decides it).
+    """
+    destination.mkdir(parents=True, exist_ok=True)
+    if is_video(source):
+        frames = ((f"{index:06d}.png", frame) for index, frame in video_frames(source, fps))
+    else:
+        frames = ((path.name, path) for path in image_files(source))
+    names, scale = [], None
+    for name, frame in frames:
+        if isinstance(frame, Path):
+            path, frame = frame, _read_image(frame)
+        else:
+            path = None
+        if scale is None:
+            scale = working_scale(frame.shape[1], frame.shape[0], max_size)
+        if path is not None and scale == 1.0:
+            shutil.copyfile(path, destination / name)
+        else:
+            name = f"{Path(name).stem}.png"
+            if not cv2.imwrite(str(destination / name), _resize(frame, scale)):
+                raise FormatError(f"{destination / name}: cannot write the frame")
+        names.append(name)
+    if not names:
+        raise FormatError(f"{source}: no frames")
+    return names, scale

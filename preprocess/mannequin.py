@@ -1,0 +1,195 @@
+"""Mannequin Challenge clips -> μ per frame from the released poses -> manifest of pairs.
+
+    python -m preprocess.mannequin --clips_dir=workspace/datasets/mannequin/train \\
+        --frames_dir=workspace/datasets/mannequin/frames --output_dir=workspace/manifests/mc
+
+--clips_dir holds the released txt files (one per clip: URL, then per frame the
+timestamp, normalised intrinsics and world->camera pose). The frames must be
+extracted by the user from their own copy of each video into
+<frames_dir>/<clip name>/, one image per txt line, named by the timestamp in
+microseconds (e.g. 33366667.png) or, with --frame_naming=order, in sorted order.
+
+Sparse points come from SIFT matches between frames `--triangulation_gap`
+apart, triangulated with the released poses (the poses are kept: they define
+the clip's scale); with --full_sfm COLMAP reconstructs each clip instead (its
+own poses and scale). <output_dir>/frames links to --frames_dir.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+from absl import flags, logging
+
+from preprocess import colmap, frames, shared_flags
+from preprocess.calibration import mannequin_pixel_intrinsics, read_mannequin_clip
+from preprocess.median_depth import median_depth
+from preprocess.pairs import scene_records
+from preprocess.runner import SceneResult, link_root, run_scenes
+from preprocess.triangulation import calibrated_pair_points
+from rmd_tf.cli import run_app
+from rmd_tf.errors import FormatError
+from rmd_tf.geometry import relative_pose
+
+FLAGS = flags.FLAGS
+LINK_NAME = "frames"
+
+
+@dataclasses.dataclass
+class Frame:
+    """A frame with its known camera, in the shape `preprocess.pairs.scene_records` expects."""
+
+    name: str
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    width: int
+    height: int
+    depths: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    point_ids: None = None
+
+
+def define_flags() -> None:
+    flags.DEFINE_string("clips_dir", None, "Folder of Mannequin Challenge clip txt files.")
+    flags.DEFINE_string("frames_dir", None, "Folder with one sub-folder of extracted frames per clip.")
+    flags.DEFINE_enum("frame_naming", "timestamp", ["timestamp", "order"],
+                      "Frame files are named by the txt timestamp (µs), or match the txt lines in sorted order.")
+    flags.DEFINE_integer("triangulation_gap", 2, "Frames this many txt lines apart are matched and triangulated.")
+    flags.DEFINE_bool("full_sfm", False, "Run COLMAP on each clip instead of using the released poses.")
+    flags.DEFINE_float("max_epipolar_px", 2.0, "Matches further from their epipolar line are dropped.")
+    shared_flags.define_output_flags("mannequin")
+    shared_flags.define_median_depth_flags()
+    shared_flags.define_pair_flags()
+    flags.mark_flags_as_required(["clips_dir", "frames_dir", "output_dir"])
+
+
+def clip_frames(clip_path: Path, frame_dir: Path) -> list[Frame]:
+    """The clip's frames with pixel intrinsics (at the extracted size) and poses."""
+    clip = read_mannequin_clip(clip_path)
+    files = frames.image_files(frame_dir) if frame_dir.is_dir() else []
+    if FLAGS.frame_naming == "order":
+        if len(files) != len(clip.timestamps_us):
+            raise FormatError(f"{frame_dir}: {len(files)} frames for {len(clip.timestamps_us)} txt lines")
+        chosen = files
+    else:
+        by_stem = {p.stem: p for p in files}
+        missing = [t for t in clip.timestamps_us if str(t) not in by_stem]
+        if missing:
+            raise FormatError(f"{frame_dir}: no frame for {len(missing)} timestamp(s), e.g. {missing[0]}")
+        chosen = [by_stem[str(t)] for t in clip.timestamps_us]
+    image = cv2.imread(str(chosen[0]))
+    if image is None:
+        raise FormatError(f"{chosen[0]}: not a readable image")
+    height, width = image.shape[:2]
+    Ks = mannequin_pixel_intrinsics(clip.intrinsics_normalised, width, height)
+    return [
+        Frame(path.name, K, pose, width, height)
+        for path, K, pose in zip(chosen, Ks, clip.cam_from_world)
+    ]
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FormatError(f"{path}: not a readable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def triangulate_clip(clip_frames_: list[Frame], frame_dir: Path) -> list[Frame]:
+    """Each frame with the depths of the points triangulated with its gap-neighbours."""
+    depths = [[] for _ in clip_frames_]
+    gap = FLAGS.triangulation_gap
+    images = {}
+    for i in range(len(clip_frames_) - gap):
+        j = i + gap
+        first, second = clip_frames_[i], clip_frames_[j]
+        for k in (i, j):
+            if k not in images:
+                images[k] = _read_rgb(frame_dir / clip_frames_[k].name)
+        points = calibrated_pair_points(
+            images[i],
+            images[j],
+            first.K,
+            second.K,
+            relative_pose(second.cam_from_world, first.cam_from_world),
+            max_epipolar_px=FLAGS.max_epipolar_px,
+            max_reprojection_px=FLAGS.max_reprojection_error,
+        )
+        depths[i].append(points.depth1)
+        depths[j].append(points.depth2)
+        images.pop(i)
+    return [
+        dataclasses.replace(frame, depths=np.concatenate(d) if d else np.zeros(0))
+        for frame, d in zip(clip_frames_, depths)
+    ]
+
+
+def sfm_clip(clip_frames_: list[Frame], frame_dir: Path, scene_dir: Path) -> list:
+    """COLMAP on the clip's frames with the released intrinsics of the first frame."""
+    reconstruction = colmap.reconstruct(
+        frame_dir, scene_dir / "colmap", [f.name for f in clip_frames_], K=clip_frames_[0].K, sequential=True
+    )
+    if reconstruction is None:
+        return []
+    return list(colmap.sparse_views(reconstruction).values())
+
+
+def process_clip(scene: str, scene_dir: Path, clip_path: Path) -> SceneResult:
+    frame_dir = Path(FLAGS.frames_dir) / scene
+    known = clip_frames(clip_path, frame_dir)
+    views = sfm_clip(known, frame_dir, scene_dir) if FLAGS.full_sfm else triangulate_clip(known, frame_dir)
+    result = SceneResult(scene, num_images=len(known))
+    by_name = {view.name: view for view in views}
+    medians = {}
+    for frame in known:
+        view = by_name.get(frame.name)
+        if view is None:
+            result.dropped[frame.name] = "not registered by the reconstruction"
+            continue
+        mu = median_depth(view.depths, min_points=FLAGS.min_points)
+        result.num_points[frame.name] = mu.num_points
+        if mu.value is None:
+            result.dropped[frame.name] = mu.reason
+        else:
+            medians[frame.name] = mu.value
+    result.num_used = len(medians)
+    ordered = [by_name[f.name] for f in known if f.name in by_name]
+    result.pairs = scene_records(
+        scene, FLAGS.dataset, ordered, medians, f"{LINK_NAME}/{scene}", shared_flags.pair_criteria()
+    )
+    if not result.pairs:
+        result.status = "failed"
+        result.reason = f"no training pair ({result.num_used} of {len(known)} frames have a μ)"
+    return result
+
+
+def main(argv) -> int:
+    del argv
+    clips = sorted(Path(FLAGS.clips_dir).glob("*.txt"))
+    if not clips:
+        raise FormatError(f"{FLAGS.clips_dir}: no clip txt files")
+    output_dir = Path(FLAGS.output_dir)
+    frames_dir = Path(FLAGS.frames_dir)
+    if not frames_dir.is_dir():
+        raise FormatError(f"{frames_dir}: frames folder does not exist")
+    link_root(output_dir, frames_dir, LINK_NAME)
+    by_scene = {clip.stem: clip for clip in clips}
+    logging.info("%d clip(s)", len(by_scene))
+    results = run_scenes(
+        output_dir,
+        list(by_scene),
+        lambda scene, scene_dir: process_clip(scene, scene_dir, by_scene[scene]),
+        FLAGS.dataset,
+    )
+    return 0 if all(r.status == "done" for r in results) else 1
+
+
+def run() -> None:
+    """Console entry point `rmd-mannequin`."""
+    run_app(main, define_flags)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,143 @@
+"""View-pair selection for moving-camera scenes.
+
+A pair is useful for training when the two views see the same surfaces
+(overlap) and are far enough apart for depth to change the warp (baseline).
+Both are measured relative to the scene, not in absolute units, because the
+reconstruction's units are arbitrary:
+
+* baseline ratio  b = |c1 - c2| / min(μ1, μ2), camera-centre distance over the
+  median depth; keep min_baseline_ratio <= b <= max_baseline_ratio (defaults
+  0.02 and 0.3: a 1 px-per-metre parallax of a few percent at the median depth,
+  yet not so wide that most pixels are occluded or leave the other view);
+* relative rotation angle <= max_rotation_deg (default 20°);
+* covisibility = shared sparse points / fewer of the two point counts
+  >= min_covisibility (default 0.3), when point ids are known.
+
+Each view gets the valid partner whose baseline ratio is closest to
+target_baseline_ratio (default 0.08); duplicate pairs are kept once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from rmd_tf.data.manifest import PairRecord
+from rmd_tf.geometry import relative_pose
+
+
+@dataclasses.dataclass(frozen=True)
+class PairCriteria:
+    """Thresholds of the pair criterion (see the module docstring)."""
+
+    min_baseline_ratio: float = 0.02
+    max_baseline_ratio: float = 0.3
+    target_baseline_ratio: float = 0.08
+    max_rotation_deg: float = 20.0
+    min_covisibility: float = 0.3
+
+
+@dataclasses.dataclass(frozen=True)
+class PairView:
+    """What pair selection needs to know of a view: pose, μ and observed points."""
+
+    cam_from_world: np.ndarray
+    median_depth: float
+    point_ids: np.ndarray | None = None
+
+
+def camera_centre(cam_from_world: np.ndarray) -> np.ndarray:
+    """World position of the camera centre: -R^T t."""
+    return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
+
+
+def rotation_angle_deg(cam2_from_world: np.ndarray, cam1_from_world: np.ndarray) -> float:
+    """Angle of the relative rotation between two cameras, in degrees."""
+    relative = cam2_from_world[:3, :3] @ cam1_from_world[:3, :3].T
+    cosine = np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cosine)))
+
+
+def covisibility(ids1: np.ndarray | None, ids2: np.ndarray | None) -> float | None:
+    """Shared points over the smaller point count, None when ids are unknown."""
+    if ids1 is None or ids2 is None:
+        return None
+    smaller = min(len(ids1), len(ids2))
+    if smaller == 0:
+        return 0.0
+    return len(np.intersect1d(ids1, ids2)) / smaller
+
+
+def pair_score(first: PairView, second: PairView, criteria: PairCriteria) -> float | None:
+    """Distance of the baseline ratio from the target, None when the pair fails a criterion."""
+    baseline = np.linalg.norm(camera_centre(first.cam_from_world) - camera_centre(second.cam_from_world))
+    ratio = baseline / min(first.median_depth, second.median_depth)
+    if not criteria.min_baseline_ratio <= ratio <= criteria.max_baseline_ratio:
+        return None
+    if rotation_angle_deg(second.cam_from_world, first.cam_from_world) > criteria.max_rotation_deg:
+        return None
+    shared = covisibility(first.point_ids, second.point_ids)
+    if shared is not None and shared < criteria.min_covisibility:
+        return None
+    return abs(ratio - criteria.target_baseline_ratio)
+
+
+def select_pairs(views: list[PairView], criteria: PairCriteria = PairCriteria()) -> list[tuple[int, int]]:
+    """Indices (i, j), i < j, of the chosen pairs of one scene (see the module docstring)."""
+    chosen = set()
+    for i, view in enumerate(views):
+        best, best_score = None, np.inf
+        for j, other in enumerate(views):
+            if i == j:
+                continue
+            score = pair_score(view, other, criteria)
+            if score is not None and score < best_score:
+                best, best_score = j, score
+        if best is not None:
+            chosen.add((min(i, best), max(i, best)))
+    return sorted(chosen)
+
+
+def scene_records(
+    scene: str,
+    dataset: str,
+    views: list,
+    medians: dict[str, float],
+    image_prefix: str,
+    criteria: PairCriteria,
+) -> list[PairRecord]:
+    """Manifest records of the chosen pairs among the views that have a μ.
+
+    Args:
+        views: objects with name, K, cam_from_world, width, height, point_ids
+            (or None) and depths (the sparse depths μ came from), such as
+            `preprocess.colmap.SparseView`.
+        medians: μ of each usable view, by name.
+        image_prefix: folder of the images, relative to the manifest.
+    """
+    usable = [view for view in views if view.name in medians]
+    pair_views = [PairView(v.cam_from_world, medians[v.name], v.point_ids) for v in usable]
+    records = []
+    for i, j in select_pairs(pair_views, criteria):
+        first, second = usable[i], usable[j]
+        if (first.width, first.height) != (second.width, second.height):
+            continue  # a record has one image size
+        records.append(
+            PairRecord(
+                scene=scene,
+                image1=f"{image_prefix}/{first.name}",
+                image2=f"{image_prefix}/{second.name}",
+                K1=first.K,
+                K2=second.K,
+                T_2_from_1=relative_pose(second.cam_from_world, first.cam_from_world),
+                median_depth1=medians[first.name],
+                median_depth2=medians[second.name],
+                height=first.height,
+                width=first.width,
+                dataset=dataset,
+                num_points1=len(first.depths),
+                num_points2=len(second.depths),
+            )
+        )
+    return records

@@ -1,0 +1,177 @@
+"""Runs a preprocessing job scene by scene: resumable, and every outcome reported.
+
+Layout under the job's output folder (see WORKSPACE.md):
+
+    scenes/<scene>/result.json   the scene's outcome, written last and atomically
+    scenes/<scene>/...           whatever the job keeps of the scene (images, COLMAP model)
+    manifest.json                the pairs of every finished scene (paths relative to it)
+    report.json                  scenes and images processed, dropped and why, point counts
+
+A rerun skips scenes whose result says "done" and redoes failed or unfinished
+ones. The manifest and report are rewritten only after all scenes ran, each
+atomically, so an interrupted run never leaves a manifest that looks complete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from absl import logging
+
+from rmd_tf.data.manifest import Manifest, PairRecord, write_manifest
+from rmd_tf.errors import FormatError
+from rmd_tf.fileio import write_text_atomic
+
+RESULT_FILE = "result.json"
+MANIFEST_FILE = "manifest.json"
+REPORT_FILE = "report.json"
+
+
+@dataclasses.dataclass
+class SceneResult:
+    """The outcome of one scene.
+
+    Attributes:
+        scene: scene name (folder or video stem).
+        status: "done" or "failed".
+        reason: why it failed (empty when done).
+        num_images: images given to the job.
+        num_used: images that got a μ and a pose.
+        dropped: image name -> why it was dropped.
+        num_points: image name -> sparse points μ came from.
+        pairs: the scene's manifest records (image paths relative to the output folder).
+    """
+
+    scene: str
+    status: str = "done"
+    reason: str = ""
+    num_images: int = 0
+    num_used: int = 0
+    dropped: dict = dataclasses.field(default_factory=dict)
+    num_points: dict = dataclasses.field(default_factory=dict)
+    pairs: list = dataclasses.field(default_factory=list)
+
+    def to_json(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["pairs"] = [_record_to_json(record) for record in self.pairs]
+        return data
+
+    @classmethod
+    def from_json(cls, data: dict) -> SceneResult:
+        data = dict(data)
+        data["pairs"] = [PairRecord(**record) for record in data.get("pairs", [])]
+        return cls(**data)
+
+
+def _record_to_json(record: PairRecord) -> dict:
+    data = dataclasses.asdict(record)
+    for key in ("K1", "K2", "T_2_from_1"):
+        data[key] = record.__dict__[key].tolist()
+    return data
+
+
+def _load_finished(path: Path) -> SceneResult | None:
+    try:
+        result = SceneResult.from_json(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError, TypeError):
+        return None  # missing or unreadable: the scene is redone
+    return result if result.status == "done" else None
+
+
+def run_scenes(
+    output_dir: str | Path,
+    scenes: list[str],
+    process: Callable[[str, Path], SceneResult],
+    dataset: str,
+) -> list[SceneResult]:
+    """Runs `process(scene, scene_dir)` for each unfinished scene, then writes manifest and report.
+
+    A scene whose `process` raises is marked failed with the error as reason;
+    the other scenes still run.
+    """
+    output_dir = Path(output_dir)
+    results = []
+    for number, scene in enumerate(scenes, 1):
+        scene_dir = output_dir / "scenes" / scene
+        result_path = scene_dir / RESULT_FILE
+        finished = _load_finished(result_path)
+        if finished is not None:
+            logging.info("[%d/%d] %s: finished before, skipped", number, len(scenes), scene)
+            results.append(finished)
+            continue
+        scene_dir.mkdir(parents=True, exist_ok=True)
+        start = time.monotonic()
+        logging.info("[%d/%d] %s: processing", number, len(scenes), scene)
+        try:
+            result = process(scene, scene_dir)
+        except Exception as error:  # one broken scene must not stop the others
+            logging.exception("%s failed", scene)
+            result = SceneResult(scene, status="failed", reason=f"{type(error).__name__}: {error}")
+        write_text_atomic(result_path, json.dumps(result.to_json(), indent=1))
+        logging.info(
+            "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs)%s",
+            number,
+            len(scenes),
+            scene,
+            result.status,
+            time.monotonic() - start,
+            result.num_used,
+            result.num_images,
+            len(result.pairs),
+            f": {result.reason}" if result.reason else "",
+        )
+        results.append(result)
+    write_outputs(output_dir, results, dataset)
+    return results
+
+
+def write_outputs(output_dir: Path, results: list[SceneResult], dataset: str) -> None:
+    """Writes manifest.json (finished scenes' pairs) and report.json, each atomically."""
+    pairs = [record for result in results if result.status == "done" for record in result.pairs]
+    if pairs:
+        write_manifest(output_dir / MANIFEST_FILE, Manifest(dataset, pairs))
+    report = {
+        "dataset": dataset,
+        "scenes": len(results),
+        "scenes_done": sum(r.status == "done" for r in results),
+        "scenes_failed": {r.scene: r.reason for r in results if r.status != "done"},
+        "images": sum(r.num_images for r in results),
+        "images_used": sum(r.num_used for r in results),
+        "pairs": len(pairs),
+        "manifest": MANIFEST_FILE if pairs else None,
+        "per_scene": [
+            {key: value for key, value in r.to_json().items() if key != "pairs"} | {"pairs": len(r.pairs)}
+            for r in results
+        ],
+    }
+    write_text_atomic(output_dir / REPORT_FILE, json.dumps(report, indent=1))
+    logging.info(
+        "%d/%d scenes done, %d/%d images used, %d pairs -> %s",
+        report["scenes_done"],
+        report["scenes"],
+        report["images_used"],
+        report["images"],
+        len(pairs),
+        output_dir / MANIFEST_FILE if pairs else "no manifest (no pairs)",
+    )
+
+
+def link_root(output_dir: Path, target: Path, name: str) -> None:
+    """Makes <output_dir>/<name> a symbolic link to `target` (replacing an older link).
+
+    Manifests refer to images through such links, so that their paths stay
+    relative to the manifest while large data sets stay where they are.
+    """
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    link = output_dir / name
+    if link.is_symlink():
+        link.unlink()
+    elif link.exists():
+        raise FormatError(f"{link} exists and is not a link; move it away or choose another --output_dir")
+    os.symlink(Path(target).resolve(), link, target_is_directory=True)

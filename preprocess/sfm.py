@@ -1,0 +1,187 @@
+"""Moving-camera scenes (image folders or videos) -> COLMAP -> μ per image -> manifest of pairs.
+
+    python -m preprocess.sfm --input_dir=workspace/datasets/my_videos \\
+        --output_dir=workspace/manifests/my_videos
+
+Each sub-folder of images and each video under --input_dir is a scene. Frames
+are copied into <output_dir>/scenes/<scene>/images at the working size; COLMAP
+runs on the copies (or an existing model is imported with --import_model);
+each registered image gets μ, the median depth of the sparse points it sees;
+pairs are chosen per `preprocess.pairs`. See WORKSPACE.md for the outputs.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from absl import app, flags, logging
+
+from preprocess import colmap, frames, shared_flags
+from preprocess.median_depth import median_depth
+from preprocess.pairs import PairCriteria, scene_records
+from preprocess.runner import SceneResult, run_scenes
+from rmd_tf.cli import run_app
+from rmd_tf.errors import FormatError, InputError
+from rmd_tf.fileio import write_text_atomic
+
+FLAGS = flags.FLAGS
+IMAGES_DIR = "images"
+VIEWS_FILE = "views.json"
+
+
+def define_flags() -> None:
+    flags.DEFINE_string("input_dir", None, "Folder of scenes: sub-folders of frames and/or video files.")
+    flags.DEFINE_float("video_fps", 5.0, "Frames per second extracted from videos.")
+    flags.DEFINE_integer("max_image_size", 640,
+                         "Frames are scaled so that their longer side is at most this (0: keep).")
+    flags.DEFINE_enum("matcher", "auto", ["auto", "exhaustive", "sequential"],
+                      "COLMAP matching; auto: sequential for videos and scenes over 50 frames.")
+    flags.DEFINE_string("intrinsics", "",
+                        "Known pinhole intrinsics 'fx,fy,cx,cy' at the original frame size "
+                        "(integer = pixel centre); empty: COLMAP estimates them.")
+    flags.DEFINE_string("import_model", "",
+                        "Path, relative to each scene's input folder, of an existing COLMAP sparse "
+                        "model (cameras/images/points3D .bin or .txt) to import instead of running SfM.")
+    flags.DEFINE_float("min_registered_fraction", 0.5,
+                       "A scene whose reconstruction registers fewer of its frames fails.")
+    flags.DEFINE_enum("mapper", "global", ["global", "incremental"],
+                      "COLMAP mapper: global (GLOMAP; reliable on street scenes) or incremental.")
+    flags.DEFINE_integer("seed", 0, "COLMAP's random seed.")
+    shared_flags.define_output_flags("sfm")
+    shared_flags.define_median_depth_flags()
+    shared_flags.define_pair_flags()
+    flags.mark_flags_as_required(["input_dir", "output_dir"])
+
+
+def parse_intrinsics(text: str) -> np.ndarray | None:
+    """K [3, 3] from 'fx,fy,cx,cy', None for an empty string."""
+    if not text:
+        return None
+    try:
+        fx, fy, cx, cy = (float(v) for v in text.split(","))
+    except ValueError as error:
+        raise InputError(f"--intrinsics must be 'fx,fy,cx,cy', got {text!r}") from error
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def scaled_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
+    """K of an image resized by `scale` (half-pixel centres, as rmd_tf.geometry)."""
+    out = np.array(K, np.float64)
+    out[:2, :2] *= scale
+    out[:2, 2] = scale * (out[:2, 2] + 0.5) - 0.5
+    return out
+
+
+def views_to_result(
+    scene: str,
+    scene_dir: Path,
+    names: list[str],
+    views: dict[str, colmap.SparseView],
+    dataset: str,
+    criteria: PairCriteria,
+) -> SceneResult:
+    """μ for every registered view, the dropped ones with reasons, the pairs; writes views.json."""
+    result = SceneResult(scene, num_images=len(names))
+    medians = {}
+    for name in names:
+        view = views.get(name)
+        if view is None:
+            result.dropped[name] = "not registered by the reconstruction"
+            continue
+        mu = median_depth(view.depths, view.errors, FLAGS.min_points, FLAGS.max_reprojection_error)
+        result.num_points[name] = mu.num_points
+        if mu.value is None:
+            result.dropped[name] = mu.reason
+        else:
+            medians[name] = mu.value
+    result.num_used = len(medians)
+    ordered = [views[name] for name in names if name in views]
+    result.pairs = scene_records(
+        scene, dataset, ordered, medians, f"scenes/{scene}/{IMAGES_DIR}", criteria
+    )
+    write_views(scene_dir / VIEWS_FILE, ordered, medians)
+    if not result.pairs:
+        result.status = "failed"
+        result.reason = f"no training pair ({result.num_used} of {len(names)} images have a μ)"
+    return result
+
+
+def write_views(path: Path, views: list[colmap.SparseView], medians: dict[str, float]) -> None:
+    """Per-view K, pose, μ and point count of a scene, for inspection and tests."""
+    data = [
+        {
+            "name": v.name,
+            "K": v.K.tolist(),
+            "cam_from_world": v.cam_from_world.tolist(),
+            "median_depth": medians.get(v.name),
+            "num_points": int(len(v.depths)),
+        }
+        for v in views
+    ]
+    write_text_atomic(path, json.dumps(data, indent=1))
+
+
+def process_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
+    """COLMAP (or an imported model) on one scene's frames."""
+    images_dir = scene_dir / IMAGES_DIR
+    # An imported model fixes the image names and size: its frames are copied unchanged.
+    max_size = 0 if FLAGS.import_model else FLAGS.max_image_size
+    names, scale = frames.copy_frames(source, images_dir, max_size, FLAGS.video_fps)
+    if FLAGS.import_model:
+        reconstruction = colmap.read_model(source / FLAGS.import_model)
+    else:
+        K = parse_intrinsics(FLAGS.intrinsics)
+        sequential = FLAGS.matcher == "sequential" or (
+            FLAGS.matcher == "auto" and (frames.is_video(source) or len(names) > 50)
+        )
+        reconstruction = colmap.reconstruct(
+            images_dir,
+            scene_dir / "colmap",
+            image_names=names,
+            K=None if K is None else scaled_intrinsics(K, scale),
+            sequential=sequential,
+            seed=FLAGS.seed,
+            mapper=FLAGS.mapper,
+        )
+    if reconstruction is None:
+        return SceneResult(scene, "failed", "COLMAP registered no images", num_images=len(names))
+    registered = reconstruction.num_reg_images()
+    if registered < max(2, FLAGS.min_registered_fraction * len(names)):
+        return SceneResult(
+            scene,
+            "failed",
+            f"COLMAP registered only {registered} of {len(names)} images",
+            num_images=len(names),
+        )
+    views = colmap.sparse_views(reconstruction)
+    return views_to_result(
+        scene, scene_dir, names, views, FLAGS.dataset, shared_flags.pair_criteria()
+    )
+
+
+def main(argv) -> int:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    input_dir = Path(FLAGS.input_dir)
+    scenes = frames.find_scenes(input_dir)
+    if not scenes:
+        raise FormatError(f"{input_dir}: no scene (no image folder, no video)")
+    logging.info("%d scene(s) under %s", len(scenes), input_dir)
+    results = run_scenes(
+        FLAGS.output_dir,
+        list(scenes),
+        lambda scene, scene_dir: process_scene(scene, scene_dir, scenes[scene]),
+        FLAGS.dataset,
+    )
+    return 0 if all(r.status == "done" for r in results) else 1
+
+
+def run() -> None:
+    """Console entry point `rmd-sfm`."""
+    run_app(main, define_flags)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,290 @@
+"""The manifest: a versioned JSON list of view pairs, the contract between preprocess/ and training.
+
+Format (UTF-8 JSON), version 1, one pair record per line so files stay greppable::
+
+    {"format": "rmd_tf.manifest", "version": 1, "dataset": "kitti_eigen_train", "pairs": [
+    {"scene": "2011_09_26_drive_0001", "image1": "kitti/.../0000000000.png", "image2": "...",
+     "K1": [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "K2": [...], "T_2_from_1": [[...], ... 4x4],
+     "median_depth1": 11.2, "median_depth2": 11.3, "height": 375, "width": 1242,
+     "dataset": "kitti", "num_points1": 812, "num_points2": 812}
+    ]}
+
+* `image1`, `image2`: POSIX paths relative to the manifest's directory.
+* `K1`, `K2`: pixel intrinsics at the stored image size (`height`, `width`), integer
+  pixel = pixel centre (see `rmd_tf.geometry`).
+* `T_2_from_1`: maps camera-1 points into camera 2 (OpenCV axes).
+* `median_depth1/2` (μ): median z-depth of each view's sparse points, in the units of the
+  pose translation. `num_points1/2` (optional): how many points μ came from.
+* `dataset`: the record's source data set ("kitti", "mannequin", "synthetic", ...).
+
+Reading is strict about structure and types (unknown fields are errors, so a misspelt
+optional field is not silently dropped) but accepts the non-standard JSON tokens NaN and
+Infinity, so that `validate_manifest` can name the record that holds them. Writing refuses
+non-finite numbers: the files it writes are standard JSON.
+
+The validator lives in `rmd_tf.data.manifest_validation` and is re-exported here.
+CLI: `python -m rmd_tf.data.manifest --manifest=FILE` prints every problem (exit status 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from absl import app, flags
+
+from rmd_tf.data.manifest_validation import (
+    ManifestError,
+    Problem,
+    require_valid,
+    validate_manifest,
+)
+from rmd_tf.errors import FormatError, InputError
+from rmd_tf.fileio import write_text_atomic
+
+__all__ = [
+    "FORMAT", "VERSION", "SUPPORTED_VERSIONS", "PairRecord", "Manifest", "read_manifest",
+    "write_manifest", "validate_manifest", "require_valid", "Problem", "ManifestError",
+    "check_file", "define_flags", "main",
+]
+
+FORMAT = "rmd_tf.manifest"
+VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+
+_TOP_LEVEL_FIELDS = ("format", "version", "dataset", "pairs")
+_REQUIRED_FIELDS = (
+    "scene", "image1", "image2", "K1", "K2", "T_2_from_1",
+    "median_depth1", "median_depth2", "height", "width", "dataset",
+)
+_OPTIONAL_FIELDS = ("num_points1", "num_points2")
+
+
+@dataclasses.dataclass(eq=False)
+class PairRecord:
+    """One training pair of views; the fields mirror the JSON record (see the module docstring)."""
+
+    scene: str
+    image1: str
+    image2: str
+    K1: np.ndarray
+    K2: np.ndarray
+    T_2_from_1: np.ndarray
+    median_depth1: float
+    median_depth2: float
+    height: int
+    width: int
+    dataset: str
+    num_points1: int | None = None
+    num_points2: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("K1", "K2", "T_2_from_1"):
+            try:
+                setattr(self, name, np.array(getattr(self, name), dtype=np.float64))
+            except (TypeError, ValueError) as error:
+                raise InputError(f"PairRecord.{name} is not a numeric matrix: {error}") from error
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, PairRecord):
+            return NotImplemented
+        names = [field.name for field in dataclasses.fields(self)]
+        return all(_same(getattr(self, name), getattr(other, name)) for name in names)
+
+
+@dataclasses.dataclass
+class Manifest:
+    """A data set's list of pairs. `path` is the file it was read from (None if built in memory)."""
+
+    dataset: str
+    pairs: list[PairRecord]
+    path: Path | None = dataclasses.field(default=None, compare=False)
+
+    @property
+    def root(self) -> Path | None:
+        """The directory the image paths are relative to, when known."""
+        return None if self.path is None else self.path.parent
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+# ------------------------------------------------------------------- reading
+def read_manifest(path: str | os.PathLike) -> Manifest:
+    """Reads a manifest file and checks its structure and field types (not the values).
+
+    Raises:
+        FormatError: naming the file (and the record index and field) for invalid JSON,
+            another `format`, an unsupported `version`, missing, unknown or ill-typed fields.
+        OSError: when the file cannot be read.
+    """
+    path = Path(path).absolute()
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as error:
+        raise FormatError(f"{path}: not UTF-8 text (byte {error.start})") from error
+    except json.JSONDecodeError as error:
+        where = f"{path}:{error.lineno}:{error.colno}"
+        raise FormatError(f"{where}: invalid JSON: {error.msg}") from error
+    if not isinstance(data, dict):
+        raise FormatError(f"{path}: the top level must be a JSON object, got {_json_type(data)}")
+    if data.get("format") != FORMAT:
+        raise FormatError(f"{path}: 'format' must be {FORMAT!r}, got {data.get('format')!r}")
+    version = data.get("version")
+    if type(version) is not int or version not in SUPPORTED_VERSIONS:
+        supported = ", ".join(str(v) for v in SUPPORTED_VERSIONS)
+        raise FormatError(
+            f"{path}: unsupported manifest version {version!r}; supported: {supported}"
+        )
+    _check_fields(data, _TOP_LEVEL_FIELDS, (), f"{path}")
+    dataset = _expect(data["dataset"], str, "a string", f"{path}: field 'dataset'")
+    pairs = _expect(data["pairs"], list, "an array", f"{path}: field 'pairs'")
+    records = [_parse_record(item, f"{path}: pairs[{index}]") for index, item in enumerate(pairs)]
+    return Manifest(dataset, records, path)
+
+
+def _parse_record(item: object, where: str) -> PairRecord:
+    item = _expect(item, dict, "an object", where)
+    if isinstance(item.get("scene"), str):
+        where += f" (scene {item['scene']!r})"
+    _check_fields(item, _REQUIRED_FIELDS, _OPTIONAL_FIELDS, where)
+    values = {}
+    for name, value in item.items():
+        at = f"{where}, field {name!r}"
+        if name in ("scene", "image1", "image2", "dataset"):
+            values[name] = _expect(value, str, "a string", at)
+        elif name in ("K1", "K2", "T_2_from_1"):
+            values[name] = _matrix(value, 4 if name == "T_2_from_1" else 3, at)
+        elif name.startswith("median_depth"):
+            values[name] = float(_expect(value, (int, float), "a number", at))
+        else:
+            values[name] = _expect(value, int, "an integer", at)
+    return PairRecord(**values)
+
+
+def _check_fields(item: dict, required: Sequence[str], optional: Sequence[str], where: str) -> None:
+    missing = [name for name in required if name not in item]
+    if missing:
+        raise FormatError(f"{where}: missing field(s) {', '.join(missing)}")
+    unknown = sorted(set(item) - set(required) - set(optional))
+    if unknown:
+        raise FormatError(f"{where}: unknown field(s) {', '.join(unknown)}")
+
+
+def _expect(value: object, kind: type | tuple, description: str, where: str):
+    # bool is an int in Python but never a valid number here.
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise FormatError(f"{where}: expected {description}, got {_json_type(value)}")
+    return value
+
+
+def _matrix(value: object, size: int, where: str) -> np.ndarray:
+    def is_row(row: object) -> bool:
+        return isinstance(row, list) and len(row) == size and all(_is_json_number(x) for x in row)
+
+    if not (isinstance(value, list) and len(value) == size and all(is_row(row) for row in value)):
+        raise FormatError(f"{where}: expected a {size}x{size} array of numbers")
+    return np.array(value, dtype=np.float64)
+
+
+def _json_type(value: object) -> str:
+    names = {type(None): "null", bool: "a boolean", int: "a number", float: "a number",
+             str: "a string", list: "an array", dict: "an object"}
+    return names.get(type(value), type(value).__name__)
+
+
+def _is_json_number(value: object) -> bool:
+    # bool is an int in Python but never a valid number here.
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+# ------------------------------------------------------------------- writing
+def write_manifest(path: str | os.PathLike, manifest: Manifest) -> None:
+    """Writes `manifest` to `path` atomically: a temporary file beside it, then `os.replace`.
+
+    An interrupted run leaves either the old file or the new one, never a truncated one.
+
+    Raises:
+        InputError: naming the record, when a matrix has the wrong shape or a number is
+            not finite (the file would not be standard JSON).
+    """
+    path = Path(path)
+    header = json.dumps({"format": FORMAT, "version": VERSION, "dataset": manifest.dataset})
+    lines = [_record_json(record, index) for index, record in enumerate(manifest.pairs)]
+    write_text_atomic(path, header[:-1] + ', "pairs": [\n' + ",\n".join(lines) + "\n]}\n")
+
+
+def _record_json(record: PairRecord, index: int) -> str:
+    data = {}
+    for field in dataclasses.fields(record):
+        value = getattr(record, field.name)
+        if isinstance(value, np.ndarray):
+            size = 4 if field.name == "T_2_from_1" else 3
+            if value.shape != (size, size):
+                raise InputError(
+                    f"pairs[{index}].{field.name} must be {size}x{size}, got {value.shape}"
+                )
+            value = value.tolist()
+        elif isinstance(value, (np.integer, np.floating)):
+            value = value.item()
+        if value is not None or field.name not in _OPTIONAL_FIELDS:
+            data[field.name] = value
+    try:
+        return json.dumps(data, allow_nan=False, ensure_ascii=False)
+    except (ValueError, TypeError) as error:
+        where = f"pairs[{index}] (scene {record.scene!r})"
+        raise InputError(f"{where} cannot be written: {error}") from error
+
+
+
+# ----------------------------------------------------------------------- CLI
+def check_file(path: str | os.PathLike, check_images: bool = True, decode: bool = False) -> int:
+    """Reads and validates the manifest at `path`, printing every problem.
+
+    Returns:
+        The exit status: 0 when the manifest is valid, 1 otherwise.
+    """
+    try:
+        manifest = read_manifest(path)
+    except (FormatError, OSError) as error:
+        print(f"error: {error}")
+        return 1
+    problems = validate_manifest(manifest, check_images=check_images, decode=decode)
+    for problem in problems:
+        print(problem)
+    print(f"{manifest.path}: {len(manifest.pairs)} pair(s), {len(problems)} problem(s)")
+    return 1 if problems else 0
+
+
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
+    """Defines the CLI's flags (when run as a program, or in tests on their own FlagValues)."""
+    define = dict(flag_values=flag_values)
+    flags.DEFINE_string("manifest", None, "Manifest JSON file to validate.", **define)
+    flags.DEFINE_boolean("check_images", True, "Check the images and their sizes.", **define)
+    flags.DEFINE_boolean("decode", False, "Decode every image (finds truncated files).", **define)
+    flags.mark_flag_as_required("manifest", flag_values=flag_values)
+
+
+def main(argv: Sequence[str], flag_values: flags.FlagValues = flags.FLAGS) -> int:
+    """absl entry point: validates --manifest; exit status 1 when it has problems."""
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+    return check_file(flag_values.manifest, flag_values.check_images, flag_values.decode)
+
+
+def run() -> None:
+    """Console entry point `rmd-validate-manifest`."""
+    # Flags are defined only here, so an app importing this module keeps its own --manifest.
+    define_flags()
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,234 @@
+"""Validation of manifests: every problem of every record, found in one pass.
+
+`validate_manifest` checks values (finite, well-formed intrinsics and poses, μ > 0) and, when
+asked, that each image exists, is an image and has the record's size. `require_valid` turns the
+problems into one `ManifestError`. `rmd_tf.data.manifest` re-exports all four names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import struct
+from collections.abc import Sequence
+from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from rmd_tf.errors import FormatError, InputError
+
+if TYPE_CHECKING:  # manifest.py imports this module; the types are only needed for annotations
+    from rmd_tf.data.manifest import Manifest, PairRecord
+
+# Largest accepted max |R^T R - I| of a pose rotation; poses printed with ~6 digits pass.
+ROTATION_TOLERANCE = 1e-3
+_POINT_COUNT_FIELDS = ("num_points1", "num_points2")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """One thing wrong with a manifest; `index` and `scene` are None for manifest-wide problems."""
+
+    index: int | None
+    scene: str | None
+    field: str
+    message: str
+
+    def __str__(self) -> str:
+        if self.index is None:
+            return f"{self.field}: {self.message}"
+        return f"pairs[{self.index}] (scene {self.scene!r}) {self.field}: {self.message}"
+
+
+class ManifestError(FormatError):
+    """A manifest has problems; `problems` lists all of them."""
+
+    def __init__(self, problems: Sequence[Problem], source: Path | None = None):
+        self.problems = list(problems)
+        name = f"manifest {source}" if source else "manifest"
+        lines = "\n".join(f"  {problem}" for problem in self.problems)
+        super().__init__(f"{name} has {len(self.problems)} problem(s):\n{lines}")
+
+
+def validate_manifest(
+    manifest: Manifest,
+    root: str | os.PathLike | None = None,
+    check_images: bool = True,
+    decode: bool = False,
+) -> list[Problem]:
+    """Checks every record and returns all problems found (empty when the manifest is valid).
+
+    Args:
+        manifest: what to check.
+        root: directory the image paths are relative to; defaults to the manifest's own.
+        check_images: check that each image exists, is not empty, is an image and has the
+            record's size. PNG sizes come from the file header (cheap); other formats are decoded.
+        decode: decode every image fully, which also catches truncated files (slow).
+
+    Raises:
+        InputError: when images are to be checked and no root is known.
+    """
+    root = Path(root) if root is not None else manifest.root
+    if check_images and root is None:
+        raise InputError("validate_manifest needs root= to check images of an in-memory manifest")
+    problems = []
+    if not isinstance(manifest.dataset, str) or not manifest.dataset:
+        problems.append(Problem(None, None, "dataset", "must be a non-empty string"))
+    if not manifest.pairs:
+        problems.append(Problem(None, None, "pairs", "the manifest has no pairs"))
+    checked: dict[Path, str | tuple[int, int]] = {}  # images shared by several pairs are read once
+    for index, record in enumerate(manifest.pairs):
+        found = _value_problems(record)
+        for name in ("image1", "image2"):
+            messages = _image_problems(record, name, root, check_images, decode, checked)
+            found += [(name, message) for message in messages]
+        scene = record.scene if isinstance(record.scene, str) else None
+        problems += [Problem(index, scene, field, message) for field, message in found]
+    return problems
+
+
+def require_valid(
+    manifest: Manifest, root: str | os.PathLike | None = None, check_images: bool = True
+) -> None:
+    """Raises `ManifestError` listing every problem of `manifest`, if it has any."""
+    problems = validate_manifest(manifest, root, check_images)
+    if problems:
+        raise ManifestError(problems, manifest.path)
+
+
+def _value_problems(record: PairRecord) -> list[tuple[str, str]]:
+    found = []
+    for name in ("scene", "dataset"):
+        if not isinstance(getattr(record, name), str) or not getattr(record, name):
+            found.append((name, "must be a non-empty string"))
+    for name in ("height", "width"):
+        if not _is_int(getattr(record, name)):
+            found.append((name, f"must be a positive integer, got {getattr(record, name)!r}"))
+    for name in ("K1", "K2"):
+        messages = _intrinsics_problems(getattr(record, name), record.height, record.width)
+        found += [(name, message) for message in messages]
+    found += [("T_2_from_1", m) for m in _pose_problems(record.T_2_from_1)]
+    for name in ("median_depth1", "median_depth2"):
+        value = getattr(record, name)
+        if not (_is_number(value) and math.isfinite(value) and value > 0):
+            found.append((name, f"must be a finite number > 0, got {value!r}"))
+    for name in _POINT_COUNT_FIELDS:
+        value = getattr(record, name)
+        if value is not None and not _is_int(value, minimum=0):
+            found.append((name, f"must be a non-negative integer, got {value!r}"))
+    return found
+
+
+def _intrinsics_problems(K: np.ndarray, height: object, width: object) -> list[str]:
+    if np.shape(K) != (3, 3):
+        return [f"must be 3x3, got shape {np.shape(K)}"]
+    if not np.all(np.isfinite(K)):
+        return ["has non-finite entries"]
+    found = []
+    # Exact zeros, as rmd_tf.geometry.check_intrinsics requires.
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        found.append(f"must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        found.append(f"fx and fy must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if _is_int(height) and _is_int(width):
+        if not (-0.5 <= K[0, 2] <= width - 0.5 and -0.5 <= K[1, 2] <= height - 0.5):
+            found.append(
+                f"principal point ({K[0, 2]}, {K[1, 2]}) lies outside the {width}x{height} image "
+                "(intrinsics of another image size?)"
+            )
+    return found
+
+
+def _pose_problems(T: np.ndarray) -> list[str]:
+    if np.shape(T) != (4, 4):
+        return [f"must be 4x4, got shape {np.shape(T)}"]
+    if not np.all(np.isfinite(T)):
+        return ["has non-finite entries"]
+    found = []
+    if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > 1e-9:
+        found.append(f"last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    rotation = T[:3, :3]
+    error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
+    if error > ROTATION_TOLERANCE:
+        found.append(f"rotation is not orthonormal (max |R^T R - I| = {error:.3g})")
+    elif np.linalg.det(rotation) < 0:
+        found.append("rotation is a reflection (det R < 0)")
+    return found
+
+
+def _image_problems(
+    record: PairRecord, name: str, root: Path | None, check_images: bool, decode: bool,
+    checked: dict[Path, str | tuple[int, int]],
+) -> list[str]:
+    relative = getattr(record, name)
+    problem = _path_problem(relative)
+    if problem or not check_images:
+        return [problem] if problem else []
+    file = root / relative
+    if file not in checked:
+        checked[file] = _inspect_image(file, decode)
+    result = checked[file]
+    if isinstance(result, str):
+        return [result]
+    width, height = result
+    if _is_int(record.height) and _is_int(record.width):
+        if (width, height) != (record.width, record.height):
+            expected = f"{record.width}x{record.height}"
+            return [f"image is {width}x{height} (WxH) on disk, the record says {expected}: {file}"]
+    return []
+
+
+def _path_problem(relative: object) -> str | None:
+    if not isinstance(relative, str) or not relative:
+        return "must be a non-empty relative POSIX path"
+    if "\\" in relative:
+        return f"{relative!r} contains '\\'; use '/' as the separator"
+    pure = PurePosixPath(relative)
+    if pure.is_absolute() or PureWindowsPath(relative).drive:
+        return f"{relative!r} is absolute; paths must be relative to the manifest's directory"
+    depth = 0
+    for part in pure.parts:
+        depth += -1 if part == ".." else 1
+        if depth < 0:
+            return f"{relative!r} escapes the manifest's directory"
+    return None
+
+
+def _inspect_image(file: Path, decode: bool) -> str | tuple[int, int]:
+    """The (width, height) of the image at `file`, or what is wrong with it."""
+    if not file.exists():
+        return f"file does not exist: {file}"
+    if not file.is_file():
+        return f"not a regular file: {file}"
+    if file.stat().st_size == 0:
+        return f"file is empty (0 bytes): {file}"
+    size = None if decode else _png_size(file)
+    if size is None:
+        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            return f"cannot be decoded as an image: {file}"
+        size = (image.shape[1], image.shape[0])
+    return size
+
+
+def _png_size(file: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG header; None for other formats or a broken header."""
+    with open(file, "rb") as handle:
+        head = handle.read(24)
+    if head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    width, height = struct.unpack(">II", head[16:24])
+    return (width, height) if width and height else None
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+def _is_int(value: object, minimum: int = 1) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum
+

@@ -1,0 +1,140 @@
+"""μ from calibrated triangulation: Middlebury, synthetic KITTI-like pairs, and the kitti / mannequin apps."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from preprocess.triangulation import calibrated_pair_points
+from rmd_tf.data import synthetic
+from rmd_tf.data.manifest import read_manifest, validate_manifest
+from rmd_tf.geometry import relative_pose
+
+
+def truth_at(depth, pixels):
+    u, v = np.round(pixels).astype(int).T
+    return depth[v, u]
+
+
+def run_app(module, *args):
+    command = [sys.executable, "-m", module, *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=600)
+
+
+def write_rgb(path, image):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(np.round(image * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+
+
+def test_middlebury_median_depth_within_3_percent(motorcycle):
+    points = calibrated_pair_points(
+        motorcycle.left, motorcycle.right, motorcycle.K_left, motorcycle.K_right, motorcycle.T_right_from_left
+    )
+    assert len(points) > 500
+    truth = truth_at(motorcycle.depth, points.pixels1)
+    known = truth > 0
+    assert np.median(points.depth1) == pytest.approx(np.median(truth[known]), rel=0.03)
+    assert 2.4 < np.median(points.depth1) < 2.9  # metres
+
+
+@pytest.fixture(scope="module")
+def kitti_like_pairs():
+    return [synthetic.render_stereo_pair("outdoor", seed, height=192, width=640) for seed in (3, 4)]
+
+
+def test_synthetic_kitti_like_median_depth_in_metres(kitti_like_pairs):
+    for pair in kitti_like_pairs:
+        points = calibrated_pair_points(pair.image1, pair.image2, pair.K, pair.K, pair.T_2_from_1)
+        assert len(points) > 50
+        truth1 = truth_at(pair.depth1, points.pixels1)
+        truth2 = truth_at(pair.depth2, points.pixels2)
+        assert np.median(points.depth1) == pytest.approx(np.median(truth1), rel=0.03)
+        assert np.median(points.depth2) == pytest.approx(np.median(truth2), rel=0.03)
+
+
+def kitti_calibration_text(K, baseline):
+    P2 = np.hstack([K, np.zeros((3, 1))])
+    P3 = np.hstack([K, K @ np.array([[-baseline], [0.0], [0.0]])])
+    numbers = lambda a: " ".join(f"{v:.12e}" for v in np.ravel(a))  # noqa: E731
+    return "\n".join(
+        [
+            "calib_time: 09-Jan-2012 13:57:47",
+            "corner_dist: 9.950000e-02",
+            "S_rect_02: 6.400000e+02 1.920000e+02",
+            f"R_rect_02: {numbers(np.eye(3))}",
+            f"P_rect_02: {numbers(P2)}",
+            "S_rect_03: 6.400000e+02 1.920000e+02",
+            f"R_rect_03: {numbers(np.eye(3))}",
+            f"P_rect_03: {numbers(P3)}",
+            "",
+        ]
+    )
+
+
+def test_kitti_app_end_to_end(tmp_path, kitti_like_pairs):
+    root = tmp_path / "kitti_raw"
+    date, drive = "2011_09_26", "2011_09_26_drive_0001_sync"
+    (root / date).mkdir(parents=True)
+    pair = kitti_like_pairs[0]
+    (root / date / "calib_cam_to_cam.txt").write_text(kitti_calibration_text(pair.K, 0.54))
+    for index, frame in enumerate(kitti_like_pairs):
+        write_rgb(root / date / drive / "image_02" / "data" / f"{index:010d}.png", frame.image1)
+        write_rgb(root / date / drive / "image_03" / "data" / f"{index:010d}.png", frame.image2)
+    split = tmp_path / "split.txt"
+    split.write_text(f"{date}/{drive} 0 l\n{date}/{drive} 1 r\n{date}/{drive} 7 l\n")
+    out = tmp_path / "manifests" / "kitti"
+    result = run_app("preprocess.kitti", f"--kitti_root={root}", f"--split_file={split}", f"--output_dir={out}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    manifest = read_manifest(out / "manifest.json")
+    assert validate_manifest(manifest) == []
+    assert len(manifest.pairs) == 2
+    for record, frame in zip(manifest.pairs, kitti_like_pairs):
+        np.testing.assert_allclose(record.K1, frame.K, atol=1e-6)
+        np.testing.assert_allclose(record.T_2_from_1[:3, 3], [-0.54, 0.0, 0.0], atol=1e-9)
+        true_median = np.median(frame.depth1)
+        assert 0.5 * true_median < record.median_depth1 < 2.0 * true_median
+    report = json.loads((out / "report.json").read_text())
+    dropped = report["per_scene"][0]["dropped"]
+    assert list(dropped) == [f"{date}/{drive}/image_02/data/0000000007.png"]
+    assert "missing" in next(iter(dropped.values()))
+
+
+def mannequin_text(sequence):
+    height, width = sequence.images.shape[1:3]
+    K = sequence.K
+    lines = ["https://www.youtube.com/watch?v=synthetic"]
+    for index, pose in enumerate(sequence.cam_from_world):
+        # Normalised principal point of the continuous image plane: (c + 0.5) / size.
+        intrinsics = [K[0, 0] / width, K[1, 1] / height, (K[0, 2] + 0.5) / width, (K[1, 2] + 0.5) / height]
+        values = [index * 33366667, *intrinsics, 0.0, 0.0, *pose[:3].ravel()]
+        lines.append(" ".join(repr(float(v)) if i else str(v) for i, v in enumerate(values)))
+    return "\n".join(lines) + "\n"
+
+
+def test_mannequin_app_end_to_end(tmp_path):
+    sequence = synthetic.render_sequence("indoor", 5, num_frames=10, height=240, width=320)
+    clips, frames = tmp_path / "clips", tmp_path / "frames" / "clip_a"
+    clips.mkdir()
+    (clips / "clip_a.txt").write_text(mannequin_text(sequence))
+    for index, image in enumerate(sequence.images):
+        write_rgb(frames / f"{index * 33366667}.png", image)
+    out = tmp_path / "mc"
+    result = run_app(
+        "preprocess.mannequin", f"--clips_dir={clips}", f"--frames_dir={tmp_path / 'frames'}", f"--output_dir={out}"
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    manifest = read_manifest(out / "manifest.json")
+    assert validate_manifest(manifest) == []
+    assert len(manifest.pairs) >= 3
+    names = [f"{index * 33366667}.png" for index in range(len(sequence.images))]
+    for record in manifest.pairs:
+        i = names.index(record.image1.split("/")[-1])
+        j = names.index(record.image2.split("/")[-1])
+        expected = relative_pose(sequence.cam_from_world[j], sequence.cam_from_world[i])
+        np.testing.assert_allclose(record.T_2_from_1, expected, atol=1e-6)
+        np.testing.assert_allclose(record.K1, sequence.K, atol=1e-6)
+        # Known poses fix the scale: μ is in metres, near the rendered depths' median.
+        assert record.median_depth1 == pytest.approx(np.median(sequence.depths[i]), rel=0.25)
