@@ -200,3 +200,12 @@ def test_bad_input_names_the_argument(rng):
     inputs["median_depth1"] = np.zeros(2, np.float32)
     with pytest.raises(ValueError, match="median_depth"):
         losses.total_loss(**inputs)
+
+
+def test_loss_math_is_float32_for_bfloat16_network_outputs(rng):
+    inputs = loss_inputs(rng)
+    for key in ("relative_depths1", "relative_depths2"):
+        inputs[key] = [tf.cast(v, tf.bfloat16) for v in inputs[key]]
+    result = losses.total_loss(**inputs)
+    assert result.total.dtype == tf.float32
+    assert all(value.dtype == tf.float32 for value in result.terms.values())

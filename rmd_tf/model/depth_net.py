@@ -79,3 +79,25 @@ def build_relative_depthnet(
             depths[level] = _depth_head(x, f"depth{level}")
     outputs = [depths[level] for level in (1, 2, 3, 4)]
     return keras.Model(images, outputs, name=name)
+
+
+def batch_norm_layers(model: keras.Model) -> list[keras.layers.BatchNormalization]:
+    """Every BatchNormalization layer of `model`, nested models included."""
+    found = []
+    for layer in model.layers:
+        if isinstance(layer, keras.layers.BatchNormalization):
+            found.append(layer)
+        elif isinstance(layer, keras.Model):
+            found.extend(batch_norm_layers(layer))
+    return found
+
+
+def synchronize_batch_norm(model: keras.Model, synchronized: bool = True) -> None:
+    """Makes batch norm use the statistics of the global batch across replicas.
+
+    With several replicas each would otherwise normalise over its own slice
+    (one pair per GPU for the paper's batch of 12 on 12 GPUs), and the loss
+    would depend on how the batch is split.
+    """
+    for layer in batch_norm_layers(model):
+        layer.synchronized = synchronized

@@ -64,14 +64,21 @@ def _all_finite(tensors) -> tf.Tensor:
 class TrainStep:
     """A compiled training step; a non-finite loss or gradient leaves every variable untouched.
 
+    Works under any `tf.distribute` strategy (build the model and optimizer in
+    its scope): each replica computes the loss of its part of the batch and
+    its gradients (XLA-compiled when `jit_compile`), the gradients are summed
+    over replicas, and the update, or the skip, happens once for all replicas.
+
     Args:
         model: Relative DepthNet.
         optimizer: a Keras optimizer (a LossScaleOptimizer under mixed_float16).
         config: loss weights.
-        global_batch_size: pairs per step over all replicas; the per-sample
-            loss is summed and divided by it (tf.distribute convention). None:
-            the mean over the local batch.
-        jit_compile: compile the step with XLA.
+        global_batch_size: pairs per step over all replicas; each replica's
+            per-sample losses are summed and divided by it (tf.distribute
+            convention), so the summed gradient is that of the global mean.
+            None: the mean over the local batch (single replica only).
+        jit_compile: compile the forward and backward pass with XLA.
+        strategy: the distribution strategy (default: the current one).
     """
 
     def __init__(
@@ -81,17 +88,24 @@ class TrainStep:
         config: LossConfig = LossConfig(),
         global_batch_size: int | None = None,
         jit_compile: bool = False,
+        strategy: tf.distribute.Strategy | None = None,
     ):
         self.model = model
         self.optimizer = optimizer
         self.config = config
         self.global_batch_size = global_batch_size
-        optimizer.build(model.trainable_variables)
-        self._step = tf.function(self._train_step, jit_compile=jit_compile)
+        self.strategy = strategy or tf.distribute.get_strategy()
+        if self.strategy.num_replicas_in_sync > 1 and global_batch_size is None:
+            raise ValueError("global_batch_size is required with several replicas")
+        with self.strategy.scope():
+            optimizer.build(model.trainable_variables)
+        self._gradients = tf.function(self._replica_gradients, jit_compile=jit_compile)
+        self._step = tf.function(self._train_step)
 
-    def __call__(self, batch: dict) -> dict:
-        """Runs one step; returns "loss", each term's batch mean and "finite" (bool)."""
-        check_batch(batch)
+    def __call__(self, batch) -> dict:
+        """Runs one step on a (distributed) batch; returns "loss", each term and "finite"."""
+        if isinstance(batch, dict):
+            check_batch(batch)
         return self._step(batch)
 
     def _reduce(self, per_sample: tf.Tensor) -> tf.Tensor:
@@ -99,17 +113,26 @@ class TrainStep:
             return tf.reduce_mean(per_sample)
         return tf.nn.compute_average_loss(per_sample, global_batch_size=self.global_batch_size)
 
-    def _train_step(self, batch: dict) -> dict:
-        model, optimizer = self.model, self.optimizer
+    def _replica_gradients(self, batch: dict):
+        with tf.GradientTape() as tape:
+            result = compute_loss(self.model, batch, self.config, training=True)
+            loss = self._reduce(result.total)
+            scaled = self.optimizer.scale_loss(loss)
+        gradients = tape.gradient(scaled, self.model.trainable_variables)
+        logs = {name: self._reduce(value) for name, value in result.terms.items()}
+        return loss, gradients, logs
+
+    def _train_step(self, batch) -> dict:
+        model, optimizer, strategy = self.model, self.optimizer, self.strategy
         # Batch-norm statistics are updated in the forward pass; keep the old
         # values so that a non-finite step can put them back.
         saved_state = [tf.identity(v.value) for v in model.non_trainable_variables]
-        with tf.GradientTape() as tape:
-            result = compute_loss(model, batch, self.config, training=True)
-            loss = self._reduce(result.total)
-            scaled = optimizer.scale_loss(loss) if hasattr(optimizer, "scale_loss") else loss
+        loss, gradients, logs = strategy.run(self._gradients, args=(batch,))
+        total = lambda value: strategy.reduce(tf.distribute.ReduceOp.SUM, value, axis=None)  # noqa: E731
+        loss = total(loss)
+        gradients = [total(g) for g in gradients]
+        logs = {name: total(value) for name, value in logs.items()}
         variables = model.trainable_variables
-        gradients = tape.gradient(scaled, variables)
         loss_scaled = isinstance(optimizer, keras.optimizers.LossScaleOptimizer)
         # With loss scaling an overflowing gradient is normal: the optimizer
         # lowers the scale and skips that update itself.
@@ -124,8 +147,6 @@ class TrainStep:
                 variable.assign(value)
             return tf.constant(False)
 
-        applied = tf.cond(finite, apply, restore)
-        logs = {name: self._reduce(value) for name, value in result.terms.items()}
         logs["loss"] = loss
-        logs["finite"] = applied
+        logs["finite"] = tf.cond(finite, apply, restore)
         return logs

@@ -1,0 +1,1 @@
+"""Export of trained models: SavedModel with a documented serving signature."""

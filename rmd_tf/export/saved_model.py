@@ -1,0 +1,130 @@
+"""SavedModel export with a self-contained serving signature.
+
+Signatures (images of any size; inside they are resized to the trained size
+and the depth is resized back, so outputs match the input size):
+
+    serving_default(images: float32 [B, H, W, 3] in [0, 1])
+        -> relative_depth [B, H, W, 1] = exp(D_rel)
+    serve_uint8(images: uint8 [B, H, W, 3])
+        -> relative_depth
+    with_median_depth(images: float32 [B, H, W, 3], median_depth: float32 [B])
+        -> relative_depth, depth = μ · exp(D_rel)  (the scale transform)
+    with_sparse_depth(images: float32 [B, H, W, 3], sparse_depth: float32 [B, H, W])
+        -> relative_depth, depth, median_depth
+        μ is the median of the positive entries of sparse_depth (0 = no sample):
+        metric depth from any handful of sparse depth samples.
+
+`tf.saved_model.load(path)` is enough to use it; rmd_tf need not be installed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import keras
+import tensorflow as tf
+
+from rmd_tf.errors import InputError
+from rmd_tf.model import check_input_size
+from rmd_tf.model.scale import RELATIVE_DEPTH_LIMIT
+
+METADATA_FILE = "rmd_tf_export.json"
+
+
+def median_of_positive(values: tf.Tensor) -> tf.Tensor:
+    """Median of the positive entries of each row of `values` [B, N], [B]; fails on an empty row."""
+    valid = values > 0.0
+    count = tf.reduce_sum(tf.cast(valid, tf.int32), axis=1)
+    check = tf.debugging.assert_positive(
+        count, message="sparse_depth has no positive sample for at least one image"
+    )
+    with tf.control_dependencies([check]):
+        ordered = tf.sort(tf.where(valid, values, tf.fill(tf.shape(values), float("inf"))), axis=1)
+    low = tf.gather(ordered, (count - 1) // 2, batch_dims=1)
+    high = tf.gather(ordered, count // 2, batch_dims=1)
+    return 0.5 * (low + high)
+
+
+class DepthExport(tf.Module):
+    """The Relative DepthNet wrapped with resizing and the scale transform for serving."""
+
+    def __init__(self, model: keras.Model, height: int, width: int):
+        super().__init__(name="rmd_tf_depth")
+        check_input_size(height, width)
+        self.model = model
+        self.height = height
+        self.width = width
+
+    def _relative(self, images: tf.Tensor) -> tf.Tensor:
+        size = tf.shape(images)[1:3]
+        resized = tf.image.resize(images, [self.height, self.width], antialias=True)
+        relative = tf.cast(self.model(resized, training=False)[0], tf.float32)
+        relative = tf.image.resize(relative, size)  # resized in log space, then exp
+        return tf.exp(tf.clip_by_value(relative, -RELATIVE_DEPTH_LIMIT, RELATIVE_DEPTH_LIMIT))
+
+    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.float32, name="images")])
+    def serve_float(self, images):
+        return {"relative_depth": self._relative(images)}
+
+    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="images")])
+    def serve_uint8(self, images):
+        return {"relative_depth": self._relative(tf.cast(images, tf.float32) / 255.0)}
+
+    @tf.function(
+        input_signature=[
+            tf.TensorSpec([None, None, None, 3], tf.float32, name="images"),
+            tf.TensorSpec([None], tf.float32, name="median_depth"),
+        ]
+    )
+    def with_median_depth(self, images, median_depth):
+        relative = self._relative(images)
+        return {"relative_depth": relative, "depth": relative * median_depth[:, None, None, None]}
+
+    @tf.function(
+        input_signature=[
+            tf.TensorSpec([None, None, None, 3], tf.float32, name="images"),
+            tf.TensorSpec([None, None, None], tf.float32, name="sparse_depth"),
+        ]
+    )
+    def with_sparse_depth(self, images, sparse_depth):
+        batch = tf.shape(sparse_depth)[0]
+        median = median_of_positive(tf.reshape(sparse_depth, [batch, -1]))
+        relative = self._relative(images)
+        return {
+            "relative_depth": relative,
+            "depth": relative * median[:, None, None, None],
+            "median_depth": median,
+        }
+
+
+def export_saved_model(
+    model: keras.Model, path: str | os.PathLike, height: int, width: int, metadata: dict | None = None
+) -> Path:
+    """Writes the SavedModel (signatures in the module docstring) and a metadata JSON beside it.
+
+    The export goes to a temporary folder first and is renamed into place, so
+    an interrupted export never leaves a folder that looks complete.
+
+    Raises:
+        InputError: when `path` exists already.
+    """
+    path = Path(path)
+    if path.exists():
+        raise InputError(f"export folder {path} exists already; choose a new one or remove it")
+    module = DepthExport(model, height, width)
+    signatures = {
+        "serving_default": module.serve_float,
+        "serve_uint8": module.serve_uint8,
+        "with_median_depth": module.with_median_depth,
+        "with_sparse_depth": module.with_sparse_depth,
+    }
+    temporary = path.with_name(f".{path.name}.partial")
+    if temporary.exists():
+        tf.io.gfile.rmtree(str(temporary))
+    tf.saved_model.save(module, str(temporary), signatures=signatures)
+    info = {"height": height, "width": width, "signatures": sorted(signatures), **(metadata or {})}
+    (temporary / METADATA_FILE).write_text(json.dumps(info, indent=1), encoding="utf-8")
+    os.replace(temporary, path)
+    return path
