@@ -125,9 +125,14 @@ def test_manifest_records_are_consistent_with_views(sfm_run):
 
 
 def test_importing_the_written_model_reproduces_the_manifest(sfm_run):
+    """The indoor model is imported as COLMAP binary, the outdoor one as text."""
     root, _, _, _ = sfm_run
     for kind in KINDS:
-        shutil.copytree(root / "out" / "scenes" / kind / "colmap" / "model", root / "input" / kind / "sparse")
+        model = colmap.read_model(root / "out" / "scenes" / kind / "colmap" / "model")
+        target = root / "input" / kind / "sparse"
+        target.mkdir()
+        (model.write_binary if kind == "indoor" else model.write_text)(str(target))
+    assert (root / "input" / "outdoor" / "sparse" / "images.txt").is_file()
     imported = root / "import_input"
     imported.mkdir()
     for kind in KINDS:
