@@ -29,6 +29,7 @@ setup(
         "opencv-python-headless>=4.8",
         "pycolmap>=4.2,<4.3",
         "scikit-image>=0.22",
+        "tensorboard>=2.21",  # tf.summary needs it; tensorflow-cpu does not bring it
     ],
     extras_require={
         "cpu": ["tensorflow-cpu" + TENSORFLOW],
@@ -38,6 +39,9 @@ setup(
     entry_points={
         "console_scripts": [
             "rmd-demo=rmd_tf.demo:run",
+            "rmd-train=rmd_tf.train.main:run",
+            "rmd-export=rmd_tf.export.main:run",
+            "rmd-predict=rmd_tf.predict:run",
             "rmd-validate-manifest=rmd_tf.data.manifest:run",
             "rmd-sfm=preprocess.sfm:run",
             "rmd-kitti=preprocess.kitti:run",

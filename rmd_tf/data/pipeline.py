@@ -313,6 +313,7 @@ def make_dataset(
     skip_bad_records: bool = False,
     check_images: bool = True,
     views_per_scene: Sequence[int | None] | None = None,
+    skip_pairs: int = 0,
 ) -> tf.data.Dataset:
     """Batches of augmented view pairs mixed from one or several manifests.
 
@@ -326,6 +327,9 @@ def make_dataset(
             pair once); overrides `config.views_per_scene`, which applies to all
             manifests when this is None. The paper draws 40 per Mannequin scene
             and uses every KITTI pair.
+        skip_pairs: start this many pairs into the stream. Only record indices
+            are skipped (nothing is decoded), so a resumed training run continues
+            with exactly the pairs an uninterrupted run would have seen.
 
     Returns:
         A dataset of batch dicts (see the module docstring).
@@ -350,7 +354,7 @@ def make_dataset(
         streams, weights, seed=config.seed
     )
     table = {name: tf.constant(np.concatenate([t[name] for t in loaded])) for name in loaded[0]}
-    pairs = mixed.enumerate().map(
+    pairs = mixed.enumerate().skip(skip_pairs).map(
         _make_loader(table, config),
         num_parallel_calls=config.num_parallel_calls,
         deterministic=config.deterministic,

@@ -99,8 +99,10 @@ class TrainStep:
             raise ValueError("global_batch_size is required with several replicas")
         with self.strategy.scope():
             optimizer.build(model.trainable_variables)
-        self._gradients = tf.function(self._replica_gradients, jit_compile=jit_compile)
-        self._step = tf.function(self._train_step)
+        # No autograph: the step has no tensor-dependent Python control flow, and
+        # converting Keras' code on every trace costs more than the trace itself.
+        self._gradients = tf.function(self._replica_gradients, jit_compile=jit_compile, autograph=False)
+        self._step = tf.function(self._train_step, autograph=False)
 
     def __call__(self, batch) -> dict:
         """Runs one step on a (distributed) batch; returns "loss", each term and "finite"."""

@@ -1,0 +1,1 @@
+"""Evaluation: metrics (pure functions), benchmark readers, the batch evaluation job."""

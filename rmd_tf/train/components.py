@@ -1,0 +1,151 @@
+"""What a training run is built from: precision, strategy, model, optimizer, data."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import keras
+import tensorflow as tf
+from absl import logging
+
+from rmd_tf.data.manifest import read_manifest
+from rmd_tf.data.pipeline import PipelineConfig, make_dataset
+from rmd_tf.errors import InputError
+from rmd_tf.model import build_relative_depthnet, synchronize_batch_norm
+from rmd_tf.train.config import TrainConfig
+from rmd_tf.train.schedule import paper_learning_rate
+
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_has_bfloat16() -> bool:
+    """Whether the CPU computes bfloat16 natively (AMX or AVX512-BF16), from /proc/cpuinfo."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as info:
+            words = set(info.read().split())
+    except OSError:
+        return False
+    return any(flag in words for flag in BF16_CPU_FLAGS)
+
+
+def choose_precision(requested: str) -> str:
+    """The Keras dtype policy for `requested`; 'auto': fp16 on GPUs, bf16 on capable CPUs, else fp32."""
+    if requested != "auto":
+        return requested
+    if tf.config.list_physical_devices("GPU"):
+        return "mixed_float16"
+    return "mixed_bfloat16" if cpu_has_bfloat16() else "float32"
+
+
+def split_cpu(count: int) -> None:
+    """Splits the CPU into `count` logical devices; must run before TensorFlow uses a device."""
+    if count > 1:
+        cpu = tf.config.list_physical_devices("CPU")[0]
+        tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * count)
+
+
+def make_strategy(config: TrainConfig) -> tf.distribute.Strategy:
+    """The tf.distribute strategy named by --strategy."""
+    if config.strategy == "default":
+        return tf.distribute.get_strategy()
+    if config.strategy == "mirrored":
+        devices = list(config.devices) or None
+        if devices is None and not tf.config.list_physical_devices("GPU"):
+            devices = [d.name for d in tf.config.list_logical_devices("CPU")]
+        return tf.distribute.MirroredStrategy(devices)
+    if config.strategy == "multi_worker":
+        return tf.distribute.MultiWorkerMirroredStrategy()
+    if config.strategy == "tpu":
+        resolver = tf.distribute.cluster_resolver.TPUClusterResolver(tpu=config.tpu)
+        tf.config.experimental_connect_to_cluster(resolver)
+        tf.tpu.experimental.initialize_tpu_system(resolver)
+        return tf.distribute.TPUStrategy(resolver)
+    raise InputError(f"unknown strategy {config.strategy!r}")
+
+
+def encoder_weights(value: str) -> str | None:
+    return None if value.lower() in ("", "none") else value
+
+
+def build_model(config: TrainConfig, strategy: tf.distribute.Strategy) -> keras.Model:
+    """Relative DepthNet in the strategy's scope (batch norm synchronised across replicas)."""
+    weights = encoder_weights(config.encoder_weights)
+    with strategy.scope():
+        try:
+            model = build_relative_depthnet((config.height, config.width), weights)
+        except (OSError, ValueError) as error:
+            if weights != "imagenet":
+                raise
+            raise InputError(
+                "could not load the ImageNet ResNet50 weights (no network?). Put "
+                "resnet50_weights_tf_dim_ordering_tf_kernels_notop.h5 into ~/.keras/models/, "
+                f"or pass --encoder_weights=PATH or --encoder_weights=none. ({error})"
+            ) from error
+        if strategy.num_replicas_in_sync > 1:
+            synchronize_batch_norm(model)
+    return model
+
+
+def build_optimizer(
+    config: TrainConfig, max_steps: int, precision: str, strategy: tf.distribute.Strategy
+) -> keras.optimizers.Optimizer:
+    """Adam with the paper's polynomial decay; wrapped for loss scaling under mixed_float16."""
+    with strategy.scope():
+        optimizer = keras.optimizers.Adam(
+            learning_rate=paper_learning_rate(config.learning_rate, max_steps, config.lr_power),
+            beta_1=config.adam_beta1,
+            beta_2=config.adam_beta2,
+            epsilon=config.adam_epsilon,
+        )
+        if precision == "mixed_float16":
+            optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
+    return optimizer
+
+
+def views_per_scene(config: TrainConfig) -> list[int | None]:
+    """Per manifest: --views_per_scene for the moving-camera data sets, None (every pair) otherwise."""
+    chosen = []
+    for path in config.manifests:
+        dataset = read_manifest(path).dataset
+        chosen.append(config.views_per_scene if dataset in config.views_per_scene_datasets else None)
+    return chosen
+
+
+def pairs_per_epoch(config: TrainConfig) -> int:
+    """Pairs in one epoch: every pair of each manifest, or views_per_scene per scene."""
+    total = 0
+    for path, views in zip(config.manifests, views_per_scene(config)):
+        manifest = read_manifest(path)
+        total += len(manifest.pairs) if views is None else views * len({p.scene for p in manifest.pairs})
+    return total
+
+
+def total_steps(config: TrainConfig) -> int:
+    """--max_steps, or --epochs worth of batches."""
+    if config.max_steps > 0:
+        return config.max_steps
+    return config.epochs * max(1, math.ceil(pairs_per_epoch(config) / config.batch_size))
+
+
+def build_dataset(config: TrainConfig, skip_pairs: int) -> tf.data.Dataset:
+    """The mixed, augmented pair batches, starting `skip_pairs` into the stream."""
+    for path in config.manifests:
+        if not os.path.isfile(path):
+            raise InputError(f"manifest {path} does not exist")
+    pipeline = PipelineConfig(
+        height=config.height,
+        width=config.width,
+        batch_size=config.batch_size,
+        augment=config.augment,
+        seed=config.seed,
+    )
+    logging.info("data: %s, weights %s", config.manifests, config.manifest_weights or "equal")
+    return make_dataset(
+        config.manifests,
+        config.manifest_weights or None,
+        pipeline,
+        skip_bad_records=config.skip_bad_records,
+        views_per_scene=views_per_scene(config),
+        skip_pairs=skip_pairs,
+    )

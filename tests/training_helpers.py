@@ -1,0 +1,65 @@
+"""Shared by the training, export and distribution tests: a tiny synthetic run and its evaluation."""
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+from rmd_tf.data.manifest import read_manifest
+from rmd_tf.data.synthetic_dataset import ground_truth_depth
+from rmd_tf.evaluation.metrics import evaluate_image
+from rmd_tf.image_io import read_rgb
+from rmd_tf.losses import LossConfig
+from rmd_tf.train.config import TrainConfig
+from rmd_tf.train.step import compute_loss
+
+HEIGHT, WIDTH = 96, 128
+
+
+def tiny_config(manifest, model_dir, **changes) -> TrainConfig:
+    settings = dict(
+        manifests=[str(manifest)],
+        model_dir=str(model_dir),
+        height=HEIGHT,
+        width=WIDTH,
+        batch_size=2,
+        max_steps=4,
+        learning_rate=1e-3,
+        encoder_weights="none",
+        precision="float32",
+        augment=False,
+        summary_every_steps=2,
+        image_summary_every_steps=4,
+        checkpoint_every_steps=2,
+        log_every_seconds=0.0,
+    )
+    settings.update(changes)
+    return TrainConfig(**settings)
+
+
+def manifest_batch(manifest_path) -> dict:
+    """Every pair of a synthetic manifest as one batch (images stored at the training size)."""
+    manifest = read_manifest(manifest_path)
+    root = manifest.root
+    batch = {
+        "image1": np.stack([read_rgb(root / r.image1) for r in manifest.pairs]),
+        "image2": np.stack([read_rgb(root / r.image2) for r in manifest.pairs]),
+        "K1": np.stack([r.K1 for r in manifest.pairs]).astype(np.float32),
+        "K2": np.stack([r.K2 for r in manifest.pairs]).astype(np.float32),
+        "T_2_from_1": np.stack([r.T_2_from_1 for r in manifest.pairs]).astype(np.float32),
+        "median_depth1": np.array([r.median_depth1 for r in manifest.pairs], np.float32),
+        "median_depth2": np.array([r.median_depth2 for r in manifest.pairs], np.float32),
+    }
+    return {key: tf.constant(value) for key, value in batch.items()}
+
+
+def evaluate(model: keras.Model, manifest_path, training: bool = False) -> dict:
+    """Photometric loss (scale 1, inference mode) and median-scaled Abs Rel of view 1."""
+    batch = manifest_batch(manifest_path)
+    result = compute_loss(model, batch, LossConfig(), training=training)
+    depth = result.outputs["depth1"].numpy()[..., 0]
+    manifest = read_manifest(manifest_path)
+    abs_rel = [
+        evaluate_image(depth[i], ground_truth_depth(manifest_path, r.image1))["abs_rel"]
+        for i, r in enumerate(manifest.pairs)
+    ]
+    return {"photometric": float(np.mean(result.terms["photometric/scale1"])), "abs_rel": float(np.mean(abs_rel))}
