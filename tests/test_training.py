@@ -16,7 +16,7 @@ from rmd_tf.data.synthetic_dataset import write_stereo_dataset
 from rmd_tf.model import build_relative_depthnet
 from rmd_tf.train.restore import load_trained_model
 from rmd_tf.train.schedule import paper_learning_rate
-from rmd_tf.train.trainer import Trainer
+from rmd_tf.train.trainer import Trainer, TrainingError
 
 TESTS = Path(__file__).parent
 
@@ -129,3 +129,20 @@ def test_mirrored_strategy_gives_the_default_strategys_loss(tmp_path):
     assert values["replicas"] == 2
     assert values["mirrored_loss"] == pytest.approx(values["default_loss"], rel=1e-5)
     assert values["relative_update_difference"] < 1e-3
+
+
+def test_repeated_non_finite_steps_stop_the_run(manifest, tmp_path):
+    """Every step non-finite (as a corrupted batch would make it): the run stops, nothing is saved."""
+    trainer = Trainer(tiny_config(manifest, tmp_path / "run", max_steps=10, max_consecutive_nonfinite=3))
+    build = trainer._build
+
+    def build_with_failing_steps():
+        build()
+        trainer.step_fn = lambda batch: {"finite": tf.constant(False), "loss": tf.constant(np.nan)}
+
+    trainer._build = build_with_failing_steps
+    with pytest.raises(TrainingError, match="3 consecutive non-finite steps"):
+        trainer.run()
+    assert int(trainer.nonfinite_steps.numpy()) == 3
+    assert trainer.step == 0
+    assert not list((tmp_path / "run" / "checkpoints").glob("ckpt-*"))

@@ -1,4 +1,7 @@
-"""`rmd-export`: a training run's checkpoint -> TF SavedModel (and optionally TFLite).
+"""`rmd-export`: a training run's checkpoint -> TF SavedModel.
+
+No TFLite export: the signatures' antialiased resize (ScaleAndTranslate) has
+neither a TFLite builtin nor a TF Select kernel, so the converter rejects it.
 
     rmd-export --model_dir=workspace/runs/kitti --output_dir=workspace/exports/kitti
 
@@ -9,7 +12,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import tensorflow as tf
 from absl import flags, logging
 
 from rmd_tf.cli import run_app
@@ -24,16 +26,7 @@ def define_flags() -> None:
     flags.DEFINE_string("model_dir", None, "Training run folder (flags.json + checkpoints/).")
     flags.DEFINE_string("checkpoint", "", "A specific checkpoint prefix (default: the run's latest).")
     flags.DEFINE_string("output_dir", None, "Folder to create for the SavedModel (must not exist).")
-    flags.DEFINE_bool("tflite", False, "Also write model.tflite (fixed training size, float32 input).")
     flags.mark_flags_as_required(["model_dir", "output_dir"])
-
-
-def write_tflite(saved_model: Path) -> Path:
-    """Converts the SavedModel's default signature to TFLite beside it."""
-    converter = tf.lite.TFLiteConverter.from_saved_model(str(saved_model), signature_keys=["serving_default"])
-    path = saved_model / "model.tflite"
-    path.write_bytes(converter.convert())
-    return path
 
 
 def main(argv) -> int:
@@ -43,8 +36,6 @@ def main(argv) -> int:
     metadata = {"model_dir": str(FLAGS.model_dir), "scale_transform": config.scale_transform}
     path = export_saved_model(model, FLAGS.output_dir, config.height, config.width, metadata)
     logging.info("SavedModel written to %s", path)
-    if FLAGS.tflite:
-        logging.info("TFLite model written to %s", write_tflite(path))
     print(path)
     return 0
 
