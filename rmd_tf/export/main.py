@@ -10,7 +10,6 @@ The serving signatures are documented in `rmd_tf.export.saved_model` and the REA
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from absl import flags, logging
 
