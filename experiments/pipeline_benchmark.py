@@ -8,14 +8,11 @@ pipeline (decode, resize, augmentation, batching) over --num_batches batches.
 """
 
 import tempfile
-from pathlib import Path
 
-import numpy as np
 from absl import app, flags
 
-from rmd_tf.data import synthetic
-from rmd_tf.data.manifest import Manifest, PairRecord, write_manifest
 from rmd_tf.data.pipeline import PipelineConfig, benchmark_pipeline, make_dataset
+from rmd_tf.data.synthetic_dataset import write_stereo_dataset
 
 flags.DEFINE_integer("height", 256, "Training height.")
 flags.DEFINE_integer("width", 512, "Training width.")
@@ -26,35 +23,10 @@ flags.DEFINE_bool("augment", True, "Time with augmentation.")
 FLAGS = flags.FLAGS
 
 
-def write_kitti_like(folder: Path, count: int) -> Path:
-    records = []
-    for seed in range(count):
-        pair = synthetic.render_stereo_pair("outdoor", seed, height=375, width=1242)
-        synthetic.write_stereo_pair(folder / str(seed), pair)
-        records.append(
-            PairRecord(
-                scene=f"street{seed}",
-                image1=f"{seed}/images/left.png",
-                image2=f"{seed}/images/right.png",
-                K1=pair.K,
-                K2=pair.K,
-                T_2_from_1=pair.T_2_from_1,
-                median_depth1=float(np.median(pair.depth1)),
-                median_depth2=float(np.median(pair.depth2)),
-                height=375,
-                width=1242,
-                dataset="synthetic",
-            )
-        )
-    path = folder / "manifest.json"
-    write_manifest(path, Manifest("synthetic_kitti_like", records))
-    return path
-
-
 def main(argv):
     del argv
     with tempfile.TemporaryDirectory() as folder:
-        manifest = write_kitti_like(Path(folder), FLAGS.num_pairs)
+        manifest = write_stereo_dataset(folder, "outdoor", list(range(FLAGS.num_pairs)), 375, 1242)
         config = PipelineConfig(
             height=FLAGS.height, width=FLAGS.width, batch_size=FLAGS.batch_size, augment=FLAGS.augment
         )

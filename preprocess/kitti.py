@@ -20,7 +20,6 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
-import cv2
 from absl import flags, logging
 
 from preprocess import shared_flags
@@ -31,6 +30,7 @@ from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.data.manifest import PairRecord
 from rmd_tf.errors import FormatError
+from rmd_tf.image_io import read_rgb
 
 FLAGS = flags.FLAGS
 LINK_NAME = "kitti_raw"
@@ -78,13 +78,6 @@ def all_frames(root: Path, image_ext: str) -> dict[str, list[int]]:
     return drives
 
 
-def _read_rgb(path: Path):
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FormatError(f"{path}: missing or not an image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
 def process_drive(drive: str, root: Path, indices: list[int]) -> SceneResult:
     """μ for the left and right image of every listed frame of one drive."""
     date = drive.split("/")[0]
@@ -94,7 +87,7 @@ def process_drive(drive: str, root: Path, indices: list[int]) -> SceneResult:
         name = f"{index:010d}{FLAGS.image_ext}"
         relative = [f"{drive}/image_0{camera}/data/{name}" for camera in (2, 3)]
         try:
-            left, right = (_read_rgb(root / path) for path in relative)
+            left, right = (read_rgb(root / path) for path in relative)
         except FormatError as error:
             result.dropped[relative[0]] = str(error)
             continue

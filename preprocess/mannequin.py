@@ -26,13 +26,13 @@ from absl import flags, logging
 
 from preprocess import colmap, frames, shared_flags
 from preprocess.calibration import mannequin_pixel_intrinsics, read_mannequin_clip
-from preprocess.median_depth import median_depth
-from preprocess.pairs import scene_records
+from preprocess.pairs import scene_result
 from preprocess.runner import SceneResult, link_root, run_scenes
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.errors import FormatError
 from rmd_tf.geometry import relative_pose
+from rmd_tf.image_io import read_rgb
 
 FLAGS = flags.FLAGS
 LINK_NAME = "frames"
@@ -90,13 +90,6 @@ def clip_frames(clip_path: Path, frame_dir: Path) -> list[Frame]:
     ]
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FormatError(f"{path}: not a readable image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
 def triangulate_clip(clip_frames_: list[Frame], frame_dir: Path) -> list[Frame]:
     """Each frame with the depths of the points triangulated with its gap-neighbours."""
     depths = [[] for _ in clip_frames_]
@@ -107,7 +100,7 @@ def triangulate_clip(clip_frames_: list[Frame], frame_dir: Path) -> list[Frame]:
         first, second = clip_frames_[i], clip_frames_[j]
         for k in (i, j):
             if k not in images:
-                images[k] = _read_rgb(frame_dir / clip_frames_[k].name)
+                images[k] = read_rgb(frame_dir / clip_frames_[k].name)
         points = calibrated_pair_points(
             images[i],
             images[j],
@@ -140,28 +133,11 @@ def process_clip(scene: str, scene_dir: Path, clip_path: Path) -> SceneResult:
     frame_dir = Path(FLAGS.frames_dir) / scene
     known = clip_frames(clip_path, frame_dir)
     views = sfm_clip(known, frame_dir, scene_dir) if FLAGS.full_sfm else triangulate_clip(known, frame_dir)
-    result = SceneResult(scene, num_images=len(known))
     by_name = {view.name: view for view in views}
-    medians = {}
-    for frame in known:
-        view = by_name.get(frame.name)
-        if view is None:
-            result.dropped[frame.name] = "not registered by the reconstruction"
-            continue
-        mu = median_depth(view.depths, min_points=FLAGS.min_points)
-        result.num_points[frame.name] = mu.num_points
-        if mu.value is None:
-            result.dropped[frame.name] = mu.reason
-        else:
-            medians[frame.name] = mu.value
-    result.num_used = len(medians)
-    ordered = [by_name[f.name] for f in known if f.name in by_name]
-    result.pairs = scene_records(
-        scene, FLAGS.dataset, ordered, medians, f"{LINK_NAME}/{scene}", shared_flags.pair_criteria()
+    result, _ = scene_result(
+        scene, FLAGS.dataset, [f.name for f in known], by_name, f"{LINK_NAME}/{scene}",
+        shared_flags.pair_criteria(), FLAGS.min_points, FLAGS.max_reprojection_error,
     )
-    if not result.pairs:
-        result.status = "failed"
-        result.reason = f"no training pair ({result.num_used} of {len(known)} frames have a μ)"
     return result
 
 

@@ -23,6 +23,8 @@ import dataclasses
 
 import numpy as np
 
+from preprocess.median_depth import median_depth
+from preprocess.runner import SceneResult
 from rmd_tf.data.manifest import PairRecord
 from rmd_tf.geometry import relative_pose
 
@@ -141,3 +143,45 @@ def scene_records(
             )
         )
     return records
+
+
+def scene_result(
+    scene: str,
+    dataset: str,
+    names: list[str],
+    views: dict,
+    image_prefix: str,
+    criteria: PairCriteria,
+    min_points: int,
+    max_reprojection_error: float,
+) -> tuple[SceneResult, dict[str, float]]:
+    """μ for every view, the dropped images with their reasons, and the scene's pairs.
+
+    Args:
+        names: the scene's images in order.
+        views: name -> view (see `scene_records`) for the images that have a pose;
+            a view's optional `errors` (reprojection errors) filter its points.
+
+    Returns:
+        The scene's result (failed when no pair is left) and μ of each usable view.
+    """
+    result = SceneResult(scene, num_images=len(names))
+    medians = {}
+    for name in names:
+        view = views.get(name)
+        if view is None:
+            result.dropped[name] = "not registered by the reconstruction"
+            continue
+        mu = median_depth(view.depths, getattr(view, "errors", None), min_points, max_reprojection_error)
+        result.num_points[name] = mu.num_points
+        if mu.value is None:
+            result.dropped[name] = mu.reason
+        else:
+            medians[name] = mu.value
+    result.num_used = len(medians)
+    ordered = [views[name] for name in names if name in views]
+    result.pairs = scene_records(scene, dataset, ordered, medians, image_prefix, criteria)
+    if not result.pairs:
+        result.status = "failed"
+        result.reason = f"no training pair ({result.num_used} of {len(names)} images have a μ)"
+    return result, medians

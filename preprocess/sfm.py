@@ -19,12 +19,12 @@ import numpy as np
 from absl import app, flags, logging
 
 from preprocess import colmap, frames, shared_flags
-from preprocess.median_depth import median_depth
-from preprocess.pairs import PairCriteria, scene_records
+from preprocess.pairs import PairCriteria, scene_result
 from preprocess.runner import SceneResult, run_scenes
 from rmd_tf.cli import run_app
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_text_atomic
+from rmd_tf.geometry import scale_intrinsics
 
 FLAGS = flags.FLAGS
 IMAGES_DIR = "images"
@@ -66,14 +66,6 @@ def parse_intrinsics(text: str) -> np.ndarray | None:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def scaled_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
-    """K of an image resized by `scale` (half-pixel centres, as rmd_tf.geometry)."""
-    out = np.array(K, np.float64)
-    out[:2, :2] *= scale
-    out[:2, 2] = scale * (out[:2, 2] + 0.5) - 0.5
-    return out
-
-
 def views_to_result(
     scene: str,
     scene_dir: Path,
@@ -82,29 +74,12 @@ def views_to_result(
     dataset: str,
     criteria: PairCriteria,
 ) -> SceneResult:
-    """μ for every registered view, the dropped ones with reasons, the pairs; writes views.json."""
-    result = SceneResult(scene, num_images=len(names))
-    medians = {}
-    for name in names:
-        view = views.get(name)
-        if view is None:
-            result.dropped[name] = "not registered by the reconstruction"
-            continue
-        mu = median_depth(view.depths, view.errors, FLAGS.min_points, FLAGS.max_reprojection_error)
-        result.num_points[name] = mu.num_points
-        if mu.value is None:
-            result.dropped[name] = mu.reason
-        else:
-            medians[name] = mu.value
-    result.num_used = len(medians)
-    ordered = [views[name] for name in names if name in views]
-    result.pairs = scene_records(
-        scene, dataset, ordered, medians, f"scenes/{scene}/{IMAGES_DIR}", criteria
+    """The scene's μ, dropped images and pairs (`preprocess.pairs.scene_result`); writes views.json."""
+    result, medians = scene_result(
+        scene, dataset, names, views, f"scenes/{scene}/{IMAGES_DIR}", criteria,
+        FLAGS.min_points, FLAGS.max_reprojection_error,
     )
-    write_views(scene_dir / VIEWS_FILE, ordered, medians)
-    if not result.pairs:
-        result.status = "failed"
-        result.reason = f"no training pair ({result.num_used} of {len(names)} images have a μ)"
+    write_views(scene_dir / VIEWS_FILE, [views[name] for name in names if name in views], medians)
     return result
 
 
@@ -140,7 +115,7 @@ def process_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
             images_dir,
             scene_dir / "colmap",
             image_names=names,
-            K=None if K is None else scaled_intrinsics(K, scale),
+            K=None if K is None else scale_intrinsics(K, scale, scale).numpy(),
             sequential=sequential,
             seed=FLAGS.seed,
             mapper=FLAGS.mapper,

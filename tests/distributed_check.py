@@ -17,27 +17,9 @@ import tensorflow as tf
 from rmd_tf.model import synchronize_batch_norm
 from rmd_tf.train.components import split_cpu
 from rmd_tf.train.step import TrainStep
+from test_train_step import B, make_batch  # the same batch as the single-device step test
 
 split_cpu(2)
-B, H, W = 2, 64, 128
-
-
-def batch():
-    rng = np.random.default_rng(0)
-    K = np.array([[60.0, 0.0, 63.5], [0.0, 60.0, 31.5], [0.0, 0.0, 1.0]], np.float32)
-    T = np.eye(4, dtype=np.float32)
-    T[0, 3] = -0.2
-    image1 = rng.random((B, H, W, 3), np.float32)
-    values = {
-        "image1": image1,
-        "image2": np.roll(image1, -4, axis=2),
-        "K1": np.repeat(K[None], B, 0),
-        "K2": np.repeat(K[None], B, 0),
-        "T_2_from_1": np.repeat(T[None], B, 0),
-        "median_depth1": np.full(B, 3.0, np.float32),
-        "median_depth2": np.full(B, 3.0, np.float32),
-    }
-    return {key: tf.constant(value) for key, value in values.items()}
 
 
 def small_depthnet() -> keras.Model:
@@ -62,7 +44,7 @@ def one_step(strategy):
         optimizer = keras.optimizers.SGD(0.1)
     before = [w.numpy() for w in model.trainable_weights]
     step = TrainStep(model, optimizer, global_batch_size=B, strategy=strategy)
-    dataset = tf.data.Dataset.from_tensors(batch())
+    dataset = tf.data.Dataset.from_tensors(make_batch(np.random.default_rng(0)))
     if strategy.num_replicas_in_sync > 1:
         dataset = strategy.experimental_distribute_dataset(dataset)
     logs = [step(b) for b in dataset][0]
