@@ -29,6 +29,8 @@ setup(
         "opencv-python-headless>=4.8",
         "pycolmap>=4.2,<4.3",
         "scikit-image>=0.22",
+        "scipy>=1.11",  # MATLAB v5 files (Make3D, NYU splits)
+        "h5py>=3.9",  # MATLAB v7.3 files (the NYUv2 labeled set)
         "tensorboard>=2.21",  # tf.summary needs it; tensorflow-cpu does not bring it
     ],
     extras_require={
@@ -38,10 +40,11 @@ setup(
     },
     entry_points={
         "console_scripts": [
-            "rmd-demo=rmd_tf.demo:run",
+            "rmd-demo=rmd_tf.demo.main:run",
             "rmd-train=rmd_tf.train.main:run",
             "rmd-export=rmd_tf.export.main:run",
             "rmd-predict=rmd_tf.predict:run",
+            "rmd-evaluate=rmd_tf.evaluation.main:run",
             "rmd-validate-manifest=rmd_tf.data.manifest:run",
             "rmd-sfm=preprocess.sfm:run",
             "rmd-kitti=preprocess.kitti:run",

@@ -44,27 +44,50 @@ def define_flags() -> None:
     flags.mark_flags_as_required(["model", "input", "output_dir"])
 
 
-def load_predictor(path: str | Path):
-    """The serving module: a loaded SavedModel, or a run's checkpoint wrapped the same way."""
+def load_predictor(path: str | Path, checkpoint: str | None = None):
+    """The serving module: a loaded SavedModel, or a run's checkpoint wrapped the same way.
+
+    Args:
+        path: a SavedModel folder (saved_model.pb) or a training run folder (flags.json).
+        checkpoint: with a run folder, a checkpoint prefix (default: the run's latest).
+    """
     path = Path(path)
+    if not path.exists():
+        raise FormatError(f"{path}: no such model folder")
     if (path / "saved_model.pb").is_file():
         try:
             return tf.saved_model.load(str(path))
         except Exception as error:  # TensorFlow raises several types for a bad SavedModel
             raise FormatError(f"{path}: cannot load the SavedModel: {error}") from error
-    from rmd_tf.export.saved_model import DepthExport  # noqa: PLC0415
-    from rmd_tf.train.restore import load_trained_model  # noqa: PLC0415
+    from rmd_tf.export.saved_model import DepthExport
+    from rmd_tf.train.restore import load_trained_model
 
     if not (path / "flags.json").is_file():
         raise FormatError(f"{path}: neither a SavedModel (saved_model.pb) nor a training run (flags.json)")
-    model, config = load_trained_model(path)
+    model, config = load_trained_model(path, checkpoint)
     return DepthExport(model, config.height, config.width)
 
 
 def check_predictor(module) -> None:
-    for name in ("serve_float", "with_median_depth", "with_sparse_depth"):
+    for name in ("serve_float", "serve_uint8", "with_median_depth", "with_sparse_depth"):
         if not hasattr(module, name):
             raise FormatError(f"the model has no {name} signature: not an rmd-export SavedModel")
+
+
+def input_files(source: Path) -> list[Path]:
+    """The image files to predict (a video is [source]); checked before the model loads.
+
+    Raises:
+        FormatError: the input does not exist or is a folder without images.
+    """
+    if source.is_dir():
+        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise FormatError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)})")
+        return files
+    if source.is_file():
+        return [source]
+    raise FormatError(f"{source}: no such image, folder or video")
 
 
 def input_images(source: Path) -> Iterator[tuple[str, np.ndarray | None, str]]:
@@ -73,15 +96,7 @@ def input_images(source: Path) -> Iterator[tuple[str, np.ndarray | None, str]]:
         for index, frame in video_frames(source, FLAGS.video_fps):
             yield f"frame_{index:06d}", cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), ""
         return
-    if source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise FormatError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)})")
-    elif source.is_file():
-        files = [source]
-    else:
-        raise FormatError(f"{source}: no such image, folder or video")
-    for path in files:
+    for path in input_files(source):
         image = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.stat().st_size else None
         if image is None:
             yield path.stem, None, f"{path}: not a readable image"
@@ -142,6 +157,7 @@ def main(argv) -> int:
         raise InputError(f"unexpected arguments: {argv[1:]}")
     if FLAGS.median_depth < 0:
         raise InputError("--median_depth must be > 0 (or 0 for relative depth)")
+    input_files(Path(FLAGS.input))  # a wrong input fails before the (slow) model load
     module = load_predictor(FLAGS.model)
     check_predictor(module)
     output_dir = Path(FLAGS.output_dir)

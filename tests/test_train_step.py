@@ -1,4 +1,4 @@
-"""One full training step (forward, all losses, gradients, Adam) under XLA at 64x128."""
+"""One full training step (forward, all losses, gradients, Adam) at 64x128, traced and under XLA."""
 
 import keras
 import numpy as np
@@ -32,14 +32,27 @@ def snapshot(variables):
     return [np.array(v.numpy()) for v in variables]
 
 
+def make_step(jit_compile: bool) -> TrainStep:
+    keras.utils.set_random_seed(3)
+    return TrainStep(build_relative_depthnet(), keras.optimizers.Adam(1e-4), jit_compile=jit_compile)
+
+
 @pytest.fixture(scope="module")
 def compiled_step():
-    keras.utils.set_random_seed(3)
-    model = build_relative_depthnet()
-    return TrainStep(model, keras.optimizers.Adam(1e-4), jit_compile=True)
+    """The traced step (tf.function, no XLA: compiling adds minutes on 2 cores; see the slow test)."""
+    return make_step(jit_compile=False)
 
 
-def test_one_xla_step_updates_the_weights(compiled_step, rng):
+def test_one_step_updates_the_weights(compiled_step, rng):
+    check_one_step_updates_the_weights(compiled_step, rng)
+
+
+@pytest.mark.slow
+def test_one_xla_step_updates_the_weights(rng):
+    check_one_step_updates_the_weights(make_step(jit_compile=True), rng)
+
+
+def check_one_step_updates_the_weights(compiled_step, rng):
     model = compiled_step.model
     before = snapshot(model.trainable_variables)
     logs = compiled_step(make_batch(rng))

@@ -119,6 +119,7 @@ def assert_summaries_written(run_dir):
     assert saved["max_steps"] == 6 and saved["photometric_weight"] == 0.15
 
 
+@pytest.mark.slow
 def test_mirrored_strategy_gives_the_default_strategys_loss(tmp_path):
     """Two logical CPU devices, one batch: the same loss and the same update as one device."""
     result = subprocess.run(

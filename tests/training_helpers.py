@@ -31,6 +31,7 @@ def tiny_config(manifest, model_dir, **changes) -> TrainConfig:
         image_summary_every_steps=4,
         checkpoint_every_steps=2,
         log_every_seconds=0.0,
+        bn_recalibration_batches=2,
     )
     settings.update(changes)
     return TrainConfig(**settings)

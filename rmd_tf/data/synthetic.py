@@ -38,11 +38,12 @@ DEFAULT_FOV_DEG = 60.0
 # Real photographs scikit-image ships with its wheel (no download needed).
 # Left out: synthetic or binary images (checkerboard, horse, colorwheel) and
 # photos too smooth for SIFT (moon, clock, cell, retina: under 200 keypoints;
-# rocket: its sky quadrants under 30).
+# rocket: its sky quadrants under 30), and the Middlebury motorcycle, which is a test image
+# (rmd_tf.evaluation.benchmarks.middlebury) and must not appear in training data.
 PHOTOS = (
     "astronaut", "coffee", "chelsea", "brick", "grass", "gravel",
     "camera", "coins", "page", "text", "immunohistochemistry",
-    "hubble_deep_field", "stereo_motorcycle",
+    "hubble_deep_field",
 )
 # Hits closer than this (metres) along a ray are ignored: the ray's own origin.
 _MIN_HIT = 1e-6
@@ -229,8 +230,6 @@ def look_pose(centre: np.ndarray, yaw_deg: float, pitch_deg: float) -> np.ndarra
 def _photo(name: str) -> np.ndarray:
     """A scikit-image photograph as float32 RGB [h, w, 3] in [0, 1] (read-only)."""
     image = getattr(skimage.data, name)()
-    if isinstance(image, tuple):  # stereo_motorcycle: (left, right, disparity)
-        image = image[0]
     image = np.asarray(image, np.float32) / 255.0
     if image.ndim == 2:
         image = np.repeat(image[..., None], 3, axis=-1)

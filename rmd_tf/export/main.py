@@ -10,6 +10,7 @@ The serving signatures are documented in `rmd_tf.export.saved_model` and the REA
 
 from __future__ import annotations
 
+from pathlib import Path
 
 from absl import flags, logging
 
@@ -31,6 +32,8 @@ def define_flags() -> None:
 def main(argv) -> int:
     if len(argv) > 1:
         raise InputError(f"unexpected arguments: {argv[1:]}")
+    if Path(FLAGS.output_dir).exists():  # checked again when writing; here before the slow model load
+        raise InputError(f"export folder {FLAGS.output_dir} exists already; choose a new one or remove it")
     model, config = load_trained_model(FLAGS.model_dir, FLAGS.checkpoint or None)
     metadata = {"model_dir": str(FLAGS.model_dir), "scale_transform": config.scale_transform}
     path = export_saved_model(model, FLAGS.output_dir, config.height, config.width, metadata)

@@ -31,6 +31,7 @@ class TrainConfig:
     batch_size: int = 12
     epochs: int = 25
     max_steps: int = 0
+    max_minutes: float = 0.0
     learning_rate: float = 1e-4
     lr_power: float = 0.9
     adam_beta1: float = 0.9
@@ -61,6 +62,7 @@ class TrainConfig:
     image_summary_every_steps: int = 1000
     log_every_seconds: float = 10.0
     max_consecutive_nonfinite: int = 20
+    bn_recalibration_batches: int = 50
 
     def loss_config(self) -> LossConfig:
         return LossConfig(
@@ -93,6 +95,8 @@ HELP = {
     "batch_size": "View pairs per step over all replicas (paper: 12 pairs = 24 images).",
     "epochs": "Epochs, used when --max_steps is 0 (paper: 25).",
     "max_steps": "Training steps; 0 derives them from --epochs and the data size.",
+    "max_minutes": "Stop with a checkpoint after this many minutes of stepping in this process (0: no "
+                   "limit); the learning-rate schedule still runs to --max_steps, and a rerun resumes.",
     "learning_rate": "Initial Adam learning rate (paper: 1e-4).",
     "lr_power": "Power of the polynomial decay lr (1 - it / max_it)^power (paper: 0.9).",
     "adam_beta1": "Adam beta1.",
@@ -122,6 +126,8 @@ HELP = {
     "summary_every_steps": "Steps between TensorBoard scalar summaries.",
     "image_summary_every_steps": "Steps between TensorBoard image summaries.",
     "log_every_seconds": "Seconds between console progress lines.",
+    "bn_recalibration_batches": "At the end of training, recompute batch-norm statistics for the final weights "
+                                "over this many un-augmented batches (0: keep the moving averages).",
     "max_consecutive_nonfinite": "Stop after this many consecutive steps with a non-finite loss or gradient.",
 }
 

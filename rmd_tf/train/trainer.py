@@ -13,6 +13,7 @@ pairs an uninterrupted run would have seen.
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ from absl import logging
 from rmd_tf.errors import RmdError
 from rmd_tf.fileio import write_text_atomic
 from rmd_tf.train import components
+from rmd_tf.train.batch_norm import recalibrate_batch_norm
 from rmd_tf.train.config import TrainConfig, differences
 from rmd_tf.train.step import TrainStep, compute_loss, predict_relative_depths
 
@@ -57,6 +59,7 @@ class Trainer:
         self.config = config
         self.model_dir = Path(config.model_dir)
         self.stop_requested = False
+        self.time_limit_reached = False
 
     # ---------------------------------------------------------------- setup
     def _check_flags(self) -> None:
@@ -166,13 +169,28 @@ class Trainer:
             signal.signal(signal.SIGTERM, previous)
             self.writer.flush()
 
+    def _recalibrate_batch_norm(self) -> None:
+        """Batch-norm statistics for the final weights (`rmd_tf.train.batch_norm`), on un-augmented data."""
+        config = dataclasses.replace(self.config, augment=False)
+        dataset = self.strategy.experimental_distribute_dataset(components.build_dataset(config, 0))
+        start = time.monotonic()
+        used = recalibrate_batch_norm(self.model, self.strategy, iter(dataset), config.bn_recalibration_batches)
+        logging.info("batch-norm statistics recomputed over %d batches in %.0f s", used, time.monotonic() - start)
+
+    def _remaining_seconds(self, step: int, rate: float, elapsed: float) -> float:
+        """Seconds to max_steps at the current rate, or to the time limit when that comes first."""
+        remaining = (self.max_steps - step) / max(rate, 1e-9)
+        if self.config.max_minutes:
+            remaining = min(remaining, max(60.0 * self.config.max_minutes - elapsed, 0.0))
+        return remaining
+
     def _loop(self) -> dict:
         config = self.config
         consecutive_bad, logs = 0, {}
         start_step, start = self.step, time.monotonic()
         last_log = start
         iterator = iter(self.dataset)
-        while self.step < self.max_steps and not self.stop_requested:
+        while self.step < self.max_steps and not (self.stop_requested or self.time_limit_reached):
             batch = next(iterator)
             logs = self.step_fn(batch)
             self.batches_seen.assign_add(1)
@@ -196,6 +214,9 @@ class Trainer:
                 self._images(batch)
             if step % config.checkpoint_every_steps == 0:
                 self.save()
+            if config.max_minutes and now - start >= 60.0 * config.max_minutes and step < self.max_steps:
+                logging.info("time limit of %g min reached at step %d", config.max_minutes, step)
+                self.time_limit_reached = True
             if now - last_log >= config.log_every_seconds or step == self.max_steps:
                 last_log = now
                 logging.info(
@@ -208,13 +229,16 @@ class Trainer:
                     float(logs["smoothness"]),
                     float(logs["geometric"]),
                     rate * 2 * config.batch_size,
-                    _duration((self.max_steps - step) / max(rate, 1e-9)),
+                    _duration(self._remaining_seconds(step, rate, now - start)),
                 )
+        if not self.stop_requested and config.bn_recalibration_batches > 0:
+            self._recalibrate_batch_norm()
         saved = self.save()
         logging.info("%s at step %d: %s", "stopped" if self.stop_requested else "finished", self.step, saved)
         return {
             "step": self.step,
             "stopped": self.stop_requested,
+            "time_limit_reached": self.time_limit_reached,
             "checkpoint": saved,
             "nonfinite_steps": int(self.nonfinite_steps.numpy()),
             **{k: float(v) for k, v in logs.items() if k != "finite"},

@@ -1,0 +1,327 @@
+"""`rmd-demo`: the whole pipeline on data that ship with the packages — no download, no GPU.
+
+    rmd-demo                                  # about 10 minutes of training on 2 cores
+    rmd-demo --workspace=demo --minutes=30    # longer training, same steps otherwise
+
+1. renders a workspace of synthetic indoor (≈1-10 m) and outdoor (≈2-150 m) scenes: stereo
+   pairs (written as KITTI raw rigs) and moving-camera sequences (folders of frames);
+2. runs the real preprocessing: `rmd-kitti` (calibrated triangulation) on the rigs and
+   `rmd-sfm` (COLMAP) on the sequences, giving μ per image and the view-pair manifests;
+3. trains Relative DepthNet with the scale transform on the mixture (stops at --max_steps
+   or after --minutes, whichever comes first; a progress line with ETA every 10 s);
+4. exports a SavedModel;
+5. evaluates it, and the untrained network for reference, on held-out synthetic scenes of
+   both ranges and on the real Middlebury Motorcycle pair (median-scaled metrics);
+6. writes report.md and figures/ (examples.png, loss.png) into the workspace.
+
+Rerunning the same command continues: finished steps are skipped and training resumes from
+its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import tensorflow as tf
+from absl import flags
+
+from rmd_tf.cli import run_app
+from rmd_tf.demo import figures
+from rmd_tf.demo.workspace import (
+    KINDS,
+    DataSize,
+    preprocess,
+    preprocessing_summary,
+    write_stereo_rigs,
+    write_test_scenes,
+    write_videos,
+)
+from rmd_tf.errors import InputError
+from rmd_tf.evaluation.benchmarks.folder import Folder
+from rmd_tf.evaluation.benchmarks.middlebury import Middlebury
+from rmd_tf.evaluation.evaluate import (
+    BenchmarkResult,
+    evaluate_benchmark,
+    write_benchmark_outputs,
+)
+from rmd_tf.evaluation.metrics import METRICS
+from rmd_tf.evaluation.tables import METRIC_HEADERS
+from rmd_tf.fileio import write_text_atomic
+
+FLAGS = flags.FLAGS
+TRAINING_SUMMARY = "demo_training.json"
+
+
+def define_flags() -> None:
+    flags.DEFINE_string("workspace", "rmd_demo", "Workspace folder (created; a rerun continues in it).")
+    flags.DEFINE_float("minutes", 10.0, "Training time limit in minutes (0: until --max_steps).")
+    flags.DEFINE_integer("max_steps", 2000, "Training steps at most; the learning rate decays over them.")
+    flags.DEFINE_integer("height", 96, "Training height (multiple of 32).")
+    flags.DEFINE_integer("width", 128, "Training width (multiple of 32).")
+    flags.DEFINE_integer("batch_size", 4, "View pairs per step.")
+    flags.DEFINE_float("learning_rate", 1e-3, "Initial Adam learning rate (the paper's 1e-4 is for 25 epochs "
+                       "from ImageNet weights; a short run from scratch learns faster with 1e-3).")
+    flags.DEFINE_string("encoder_weights", "none", "ResNet50 weights: none, or a local .h5/.keras file "
+                        "(see the README for getting ImageNet weights onto an offline machine).")
+    flags.DEFINE_enum("precision", "auto", ["auto", "float32", "mixed_bfloat16", "mixed_float16"],
+                      "Training precision (auto: bf16 on CPUs with AMX/AVX512-BF16).")
+    flags.DEFINE_integer("seed", 0, "Seed of the scenes, the initialisation and the data order.")
+    flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per depth range.")
+    flags.DEFINE_integer("sequences", 3, "Moving-camera sequences per depth range.")
+    flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.")
+    flags.DEFINE_integer("test_scenes", 6, "Held-out test scenes per depth range.")
+    flags.DEFINE_integer("render_height", 192, "Height of the rendered raw images (preprocessing works on them).")
+    flags.DEFINE_integer("render_width", 256, "Width of the rendered raw images.")
+    flags.DEFINE_integer("examples", 2, "Test images per range in figures/examples.png.")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingOptions:
+    height: int = 96
+    width: int = 128
+    batch_size: int = 4
+    max_steps: int = 2000
+    minutes: float = 10.0
+    learning_rate: float = 1e-3
+    encoder_weights: str = "none"
+    precision: str = "auto"
+    seed: int = 0
+
+
+def train_model(run_dir: Path, manifests: list[Path], options: TrainingOptions, scale_transform: bool = True,
+                weights: list[float] | None = None) -> dict:
+    """rmd-train's Trainer on `manifests` (mixed by `weights`, default equal); resumes a finished or cut run."""
+    from rmd_tf.train.config import TrainConfig
+    from rmd_tf.train.trainer import Trainer
+
+    config = TrainConfig(
+        manifests=[str(m) for m in manifests],
+        manifest_weights=list(weights or [1.0] * len(manifests)),
+        model_dir=str(run_dir),
+        height=options.height, width=options.width, batch_size=options.batch_size,
+        max_steps=options.max_steps, max_minutes=options.minutes, learning_rate=options.learning_rate,
+        encoder_weights=options.encoder_weights, precision=options.precision, seed=options.seed,
+        scale_transform=scale_transform, checkpoint_every_steps=100, summary_every_steps=5,
+        image_summary_every_steps=200,
+    )
+    summary_path = run_dir / TRAINING_SUMMARY
+    start = time.monotonic()
+    trainer = Trainer(config)
+    result = trainer.run()
+    if result["step"] == trainer.start_step and summary_path.is_file():  # finished before: nothing ran now
+        return json.loads(summary_path.read_text(encoding="utf-8"))
+    previous = json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.is_file() else {}
+    result["seconds"] = previous.get("seconds", 0.0) + time.monotonic() - start
+    write_text_atomic(summary_path, json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def loss_history(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, total loss) from the run's TensorBoard scalars, sorted by step (last write wins)."""
+    values = {}
+    for events in sorted((run_dir / "train").glob("events.out.tfevents.*")):
+        for event in tf.compat.v1.train.summary_iterator(str(events)):
+            for value in event.summary.value:
+                if value.tag == "loss/loss":
+                    values[int(event.step)] = float(tf.make_ndarray(value.tensor))
+    steps = np.array(sorted(values), np.float64)
+    return steps, np.array([values[int(s)] for s in steps])
+
+
+def export_model(run_dir: Path, export_dir: Path) -> Path:
+    """The run's latest checkpoint as a SavedModel at <export_dir>/step_<N> (reused when present)."""
+    from rmd_tf.export.saved_model import export_saved_model
+    from rmd_tf.train.restore import load_trained_model
+
+    model, config = load_trained_model(run_dir)
+    checkpoint = tf.train.latest_checkpoint(str(run_dir / "checkpoints"))
+    path = export_dir / f"step_{checkpoint.rsplit('-', 1)[-1]}"
+    if not (path / "saved_model.pb").is_file():
+        export_saved_model(model, path, config.height, config.width,
+                           {"model_dir": str(run_dir), "scale_transform": config.scale_transform})
+    return path
+
+
+def untrained_module(options: TrainingOptions):
+    """The same network before training (same seed and encoder weights), served like an export."""
+    import keras
+
+    from rmd_tf.export.saved_model import DepthExport
+    from rmd_tf.model import build_relative_depthnet
+    from rmd_tf.train.components import encoder_weights
+
+    keras.utils.set_random_seed(options.seed)
+    model = build_relative_depthnet((options.height, options.width),
+                                    encoder_weights=encoder_weights(options.encoder_weights))
+    return DepthExport(model, options.height, options.width)
+
+
+def predictor(module):
+    def predict(images: np.ndarray) -> np.ndarray:
+        return module.serve_uint8(tf.constant(images))["relative_depth"].numpy()[..., 0]
+
+    return predict
+
+
+def test_benchmarks(root: Path, size: DataSize, seed: int) -> dict:
+    folders = write_test_scenes(root, size, seed)
+    benchmarks = {}
+    for kind in KINDS:
+        benchmark = Folder(folders[kind])
+        benchmark.key, benchmark.title = f"synthetic_{kind}", f"Held-out synthetic {kind} scenes"
+        benchmarks[benchmark.key] = benchmark
+    benchmarks["middlebury"] = Middlebury()
+    return benchmarks
+
+
+def evaluate_all(benchmarks: dict, module, output_dir: Path) -> list[BenchmarkResult]:
+    results = []
+    for benchmark in benchmarks.values():
+        result = evaluate_benchmark(benchmark, predictor(module), batch_size=8)
+        write_benchmark_outputs(result, output_dir)
+        results.append(result)
+    return results
+
+
+def example_rows(benchmarks: dict, module, per_range: int) -> list:
+    rows = []
+    for key, benchmark in benchmarks.items():
+        names = benchmark.names()[: 1 if key == "middlebury" else per_range]
+        for name in names:
+            sample = benchmark.load(name)
+            depth = predictor(module)(sample.image[None])[0]
+            rows.append((name, sample.image, depth, sample.depth, sample.mask & (sample.depth > 0)))
+    return rows
+
+
+def _metrics_rows(label: str, results: list[BenchmarkResult]) -> list[str]:
+    return [f"| {r.title} | {label} | {len(r.scores)} | " + " | ".join(f"{r.mean[m]:.3f}" for m in METRICS) + " |"
+            for r in results]
+
+
+def report(root: Path, timings: dict, data: dict, preprocessing: dict, training: dict, export: Path,
+           trained: list[BenchmarkResult], untrained: list[BenchmarkResult], options: TrainingOptions) -> str:
+    lines = [
+        "# rmd-demo report", "",
+        f"Workspace `{root}`, written {time.strftime('%Y-%m-%d %H:%M')}. Every number below comes from this run.",
+        "", "## What ran", "",
+        "| stage | seconds |", "| --- | --- |",
+        *(f"| {stage} | {seconds:.0f} |" for stage, seconds in timings.items()),
+        "", "## Data (rendered, `datasets/`)", "",
+        (f"- stereo: {data['stereo']['pairs_per_range']} pairs per range at {data['stereo']['size'][1]}×"
+        f"{data['stereo']['size'][0]}, written as KITTI raw rigs (`datasets/synthetic_stereo`);"),
+        (f"- moving camera: {data['video']['scenes_per_range']} sequences per range of {data['video']['frames']} "
+        "frames (`datasets/synthetic_video`);"),
+        "- held-out test scenes (other seeds): `datasets/benchmarks/synthetic_{indoor,outdoor}`.",
+        "", "## Preprocessing (`manifests/`)", "",
+    ]
+    stereo, video = preprocessing["stereo"], preprocessing["video"]
+    lines.append(f"- `rmd-kitti` (calibrated triangulation): {stereo['images_used']}/{stereo['images']} images got "
+                 f"μ in {stereo['scenes_done']}/{stereo['scenes']} rigs.")
+    if "mu_over_dense_median" in stereo:
+        low, mid, high = stereo["mu_over_dense_median"]
+        lines.append(f"  μ / median rendered depth per image: median {mid:.3f} (range {low:.3f}–{high:.3f}); "
+                     "μ is a median over sparse points, so it differs from the dense median by design.")
+    lines.append(f"- `rmd-sfm` (COLMAP, global mapper): {video['images_used']}/{video['images']} frames used in "
+                 f"{video['scenes_done']}/{video['scenes']} scenes.")
+    spreads = video.get("mu_ratio_cv_per_scene", {})
+    if spreads:
+        lines.append("  COLMAP's units are arbitrary; within a scene μ / median rendered depth should be constant. "
+                     "Its coefficient of variation per scene: "
+                     + ", ".join(f"{scene} {cv:.3f}" for scene, cv in spreads.items()) + ".")
+    lines += [
+        "", "## Training (`runs/demo`)", "",
+        (f"- {training['step']} steps at {options.width}×{options.height}, {options.batch_size} pairs per step, "
+        f"lr {options.learning_rate:g}, encoder weights `{options.encoder_weights}`, precision `{options.precision}`, "
+        f"scale transform on; stopped by {'the time limit' if training.get('time_limit_reached') else 'max_steps'}"
+        f" after {training['seconds']:.0f} s."),
+        (f"- final loss {training.get('loss', float('nan')):.4f}; {training['nonfinite_steps']} non-finite steps "
+        "skipped. Curve: `figures/loss.png`."),
+        f"- SavedModel: `{export}`.",
+        "", "## Evaluation (`results/`)", "",
+        ("Median-scaled metrics (as the paper's tables), lower is better except δ. The untrained row is the same "
+        "network before training."), "",
+        "| test set | model | images | " + " | ".join(METRIC_HEADERS[m] for m in METRICS) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in METRICS) + " |",
+    ]
+    for trained_result, untrained_result in zip(trained, untrained):
+        lines += _metrics_rows("trained", [trained_result]) + _metrics_rows("untrained", [untrained_result])
+    lines += [
+        "", "![examples](figures/examples.png)", "", "![loss](figures/loss.png)", "",
+        "## Next", "",
+        ("The README explains the same steps on KITTI, the Mannequin Challenge and your own videos, and how to "
+        "evaluate on the paper's benchmarks with `rmd-evaluate`."), "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv) -> int:
+    if len(argv) > 1:
+        raise InputError(f"unexpected arguments: {argv[1:]}")
+    root = Path(FLAGS.workspace)
+    root.mkdir(parents=True, exist_ok=True)
+    size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
+                    FLAGS.render_height, FLAGS.render_width)
+    options = TrainingOptions(FLAGS.height, FLAGS.width, FLAGS.batch_size, FLAGS.max_steps, FLAGS.minutes,
+                              FLAGS.learning_rate, FLAGS.encoder_weights, FLAGS.precision, FLAGS.seed)
+    timings, clock = {}, time.monotonic()
+
+    def lap(stage: str):
+        nonlocal clock
+        now = time.monotonic()
+        timings[stage] = now - clock
+        clock = now
+        print(f"[rmd-demo] {stage}: done in {timings[stage]:.0f} s", flush=True)
+
+    print(f"[rmd-demo] workspace {root.resolve()}", flush=True)
+    data = {"stereo": write_stereo_rigs(root, size, FLAGS.seed), "video": write_videos(root, size, FLAGS.seed)}
+    benchmarks = test_benchmarks(root, size, FLAGS.seed)
+    lap("render synthetic data")
+    manifests = preprocess(root, data["video"])
+    preprocessing = preprocessing_summary(root)
+    lap("preprocess (rmd-kitti, rmd-sfm)")
+    print(f"[rmd-demo] training for at most {options.minutes:g} min / {options.max_steps} steps", flush=True)
+    run_dir = root / "runs" / "demo"
+    training = train_model(run_dir, [manifests["stereo"], manifests["video"]], options)
+    lap("train")
+    export = export_model(run_dir, root / "exports" / "demo")
+    lap("export")
+    module = tf.saved_model.load(str(export))
+    untrained = untrained_module(options)
+    trained_results = evaluate_all(benchmarks, module, root / "results" / "trained")
+    untrained_results = evaluate_all(benchmarks, untrained, root / "results" / "untrained")
+    summary = {
+        "trained": {r.key: r.mean for r in trained_results},
+        "untrained": {r.key: r.mean for r in untrained_results},
+        "training": {k: v for k, v in training.items() if k != "checkpoint"},
+        "export": str(export),
+    }
+    write_text_atomic(root / "results" / "summary.json", json.dumps(summary, indent=1) + "\n")
+    lap("evaluate")
+    (root / "figures").mkdir(exist_ok=True)
+    figures.example_grid(root / "figures" / "examples.png", example_rows(benchmarks, module, FLAGS.examples))
+    figures.loss_curve(root / "figures" / "loss.png", *loss_history(run_dir))
+    lap("figures")
+    write_text_atomic(root / "report.md", report(root, timings, data, preprocessing, training, export,
+                                                 trained_results, untrained_results, options))
+    print(f"[rmd-demo] report:      {root / 'report.md'}")
+    print(f"[rmd-demo] figures:     {root / 'figures'}")
+    print(f"[rmd-demo] SavedModel:  {export}")
+    print(f"[rmd-demo] results:     {root / 'results'} (per-image CSV, summary.json)")
+    for trained_result, untrained_result in zip(trained_results, untrained_results):
+        print(f"[rmd-demo] {trained_result.title}: abs_rel {trained_result.mean['abs_rel']:.3f} "
+              f"(untrained {untrained_result.mean['abs_rel']:.3f})")
+    return 0
+
+
+def run() -> None:
+    """Console entry point `rmd-demo`."""
+    run_app(main, define_flags)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,406 @@
+"""KITTI raw, Eigen test split (697 images), ground truth projected from the Velodyne scans.
+
+Layout under `data_dir` (KITTI raw as distributed):
+
+    <date>/calib_cam_to_cam.txt, <date>/calib_velo_to_cam.txt
+    <date>/<drive>/image_02/data/<frame:010d>.png   left camera (.jpg accepted, .png preferred)
+    <date>/<drive>/image_03/data/<frame:010d>.png   right camera
+    <date>/<drive>/velodyne_points/data/<frame:010d>.bin   float32 (x, y, z, reflectance) per point
+
+The split file is the user's (rmd_tf does not ship the list); one image per line, either form:
+
+    2011_09_26/2011_09_26_drive_0002_sync 0000000069 l          Monodepth2 (side l or r, optional)
+    2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000069.png [<right image path>]
+                                                                Eigen / Monodepth v1 (first path used)
+
+Side `r`, or a first path in image_03, selects the right camera: image_03 and P_rect_03
+(Monodepth2's evaluation projects every line into camera 2; the standard list is all `l`).
+Sample names are `<drive>/image_0<k>/<frame:010d>`, in the split's line order.
+
+Ground truth follows Monodepth2's `generate_depth_map`, the protocol behind the published tables:
+
+* points with Velodyne x < 0 are dropped (x >= 0 kept);
+* (u z, v z, z) = P_rect_0k · R_rect_00 · T_cam0_from_velo · (X, 1), then u, v divided by z;
+* the point goes to column round(u) - 1, row round(v) - 1 (`np.round`: halves to even). The - 1
+  comes from KITTI's MATLAB devkit: in this project's pixel convention (integer = pixel centre,
+  0-based, `rmd_tf.geometry`) the ground truth sits one pixel left of and above where P_rect
+  projects it. It is kept so scores compare with published ones; `Sample.K` is the unshifted
+  P_rect_0k[:, :3];
+* pixels outside the W x H of S_rect_02 are dropped;
+* depth is the Velodyne x (`velodyne_x`, the legacy protocol's choice) or the projective z
+  (`camera_z`: rectified camera z plus P_rect_0k[2, 3], 2.7 mm on 2011_09_26);
+* several points on one pixel: the smallest depth; negative depths become 0 (unknown).
+
+One deliberate difference: the reference finds shared pixels with the linear index
+row·(W - 1) + col - 1, which also joins pixel (r, W - 1) with (r + 1, 0) and can write one's
+minimum into the other. Here each pixel keeps its own minimum; the two differ only in the
+first and last columns, outside the Garg crop, so no score changes.
+
+The mask is depth > 0 inside the Garg crop (`garg_crop`); the protocol keeps 1e-3 < gt < 80 m,
+median-scales each prediction and clamps it to [1e-3, 80].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from preprocess.calibration import (
+    _kitti_array,
+    kitti_stereo_calibration,
+    read_kitti_calib,
+    read_kitti_velo_to_cam,
+)
+from rmd_tf.errors import FormatError, InputError
+from rmd_tf.evaluation.benchmarks.base import (
+    Benchmark,
+    Protocol,
+    Sample,
+    read_image_uint8,
+    require_file,
+)
+from rmd_tf.fileio import write_bytes_atomic
+
+PROTOCOL = Protocol(min_depth=1e-3, max_depth=80.0, median_scaling=True, resize="bilinear")
+DEPTH_KINDS = ("velodyne_x", "camera_z")
+#: looked for in data_dir, in this order, when no split file is given.
+DEFAULT_SPLIT_FILES = ("eigen_test_files.txt", "test_files.txt")
+IMAGE_SUFFIXES = (".png", ".jpg")
+#: Garg et al.'s crop as fractions of (H, H, W, W): rows [top, bottom), columns [left, right).
+GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+#: bytes of one Velodyne point: float32 x, y, z, reflectance.
+POINT_BYTES = 16
+
+_SIDES = {"l": 2, "r": 3}
+_DRIVE = re.compile(r"(?P<date>[^/\s]+)/(?P<drive>[^/\s]+)")
+_IMAGE_PATH = re.compile(
+    r"(?P<date>[^/\s]+)/(?P<drive>[^/\s]+)/image_0(?P<camera>[23])/data/(?P<frame>[0-9]+)\.(png|jpg)"
+)
+_FRAME = re.compile(r"[0-9]+")
+
+Progress = Callable[[int, int], None]
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitEntry:
+    """One split line: the image of `camera` (2 left, 3 right) at `frame` of `<date>/<drive>`."""
+
+    date: str
+    drive: str
+    frame: int
+    camera: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.drive}/image_0{self.camera}/{self.frame:010d}"
+
+    def folder(self, root: Path) -> Path:
+        return root / self.date / self.drive
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CameraCalibration:
+    """What the ground truth of one rectified colour camera of one drive day needs.
+
+    Attributes:
+        K: intrinsics [3, 3], P_rect_0k[:, :3].
+        P_image_from_velo: [3, 4] = P_rect_0k · R_rect_00 (as 4x4) · T_cam0_from_velo.
+        image_size: (width, height) from S_rect_02.
+    """
+
+    K: np.ndarray
+    P_image_from_velo: np.ndarray
+    image_size: tuple[int, int]
+
+
+# ----------------------------------------------------------------- split file
+def find_split_file(data_dir: Path) -> Path:
+    """The first of DEFAULT_SPLIT_FILES present in `data_dir`."""
+    for name in DEFAULT_SPLIT_FILES:
+        if (data_dir / name).is_file():
+            return data_dir / name
+    raise FormatError(f"{data_dir}: no split file ({' or '.join(DEFAULT_SPLIT_FILES)}); pass "
+                      "split_file, the Eigen test split (697 lines), which rmd_tf does not ship")
+
+
+def read_eigen_split(path: Path) -> list[SplitEntry]:
+    """The entries of a split file in line order (blank lines skipped), either accepted form.
+
+    Raises:
+        FormatError: naming the file (and line) when it is missing, not UTF-8, empty, has a
+            line of neither form, or lists one image twice.
+    """
+    require_file(path, "split file")
+    try:
+        lines = path.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError as error:
+        raise FormatError(f"{path}: not UTF-8 text (byte {error.start})") from error
+    entries: dict[str, SplitEntry] = {}
+    first_line: dict[str, int] = {}
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        entry = parse_split_line(line, f"{path}:{number}")
+        if entry.name in entries:
+            raise FormatError(f"{path}:{number}: {entry.name} already listed on line {first_line[entry.name]}")
+        entries[entry.name] = entry
+        first_line[entry.name] = number
+    if not entries:
+        raise FormatError(f"{path}: the split file lists no images")
+    return list(entries.values())
+
+
+def parse_split_line(line: str, where: str) -> SplitEntry:
+    """One split line of either form; `where` prefixes the error message."""
+    tokens = line.split()
+    path = _IMAGE_PATH.fullmatch(tokens[0])
+    if path and len(tokens) <= 2:
+        return SplitEntry(path["date"], path["drive"], int(path["frame"]), int(path["camera"]))
+    drive = _DRIVE.fullmatch(tokens[0])
+    if (drive and len(tokens) in (2, 3) and _FRAME.fullmatch(tokens[1])
+            and (len(tokens) == 2 or tokens[2] in _SIDES)):
+        camera = _SIDES[tokens[2]] if len(tokens) == 3 else _SIDES["l"]
+        return SplitEntry(drive["date"], drive["drive"], int(tokens[1]), camera)
+    raise FormatError(f"{where}: expected '<date>/<drive> <frame> [l|r]' or "
+                      f"'<date>/<drive>/image_0[23]/data/<frame>.png|jpg [right path]', got {line.strip()!r}")
+
+
+# ---------------------------------------------------------------- calibration
+def read_camera_calibration(date_dir: Path, camera: int) -> CameraCalibration:
+    """Camera 2 or 3 of `<date_dir>/calib_cam_to_cam.txt` with `calib_velo_to_cam.txt`.
+
+    Raises:
+        FormatError: naming the file that is missing or malformed.
+    """
+    cam_path = require_file(date_dir / "calib_cam_to_cam.txt", "KITTI camera calibration")
+    velo_path = require_file(date_dir / "calib_velo_to_cam.txt", "KITTI Velodyne calibration")
+    values = read_kitti_calib(cam_path)
+    stereo = kitti_stereo_calibration(values, source=cam_path)
+    P_rect = _kitti_array(values, f"P_rect_0{camera}", (3, 4), f"{cam_path}: ")
+    R_rect = np.eye(4)
+    R_rect[:3, :3] = _kitti_array(values, "R_rect_00", (3, 3), f"{cam_path}: ")
+    T_cam0_from_velo = read_kitti_velo_to_cam(velo_path)
+    return CameraCalibration(
+        K=stereo.K_left if camera == 2 else stereo.K_right,
+        P_image_from_velo=P_rect @ R_rect @ T_cam0_from_velo,
+        image_size=stereo.image_size,
+    )
+
+
+# ------------------------------------------------------------- ground truth
+def read_velodyne_points(path: Path) -> np.ndarray:
+    """float32 [N, 4] (x forward, y left, z up, reflectance) of one little-endian .bin scan.
+
+    Raises:
+        FormatError: naming the file when it is missing, empty or not whole 16-byte points.
+    """
+    size = require_file(path, "Velodyne scan").stat().st_size
+    if size % POINT_BYTES:
+        raise FormatError(f"{path}: {size} bytes is not a whole number of {POINT_BYTES}-byte points "
+                          "(float32 x, y, z, reflectance); truncated?")
+    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+
+
+def velodyne_depth_map(
+    points: np.ndarray,
+    P_image_from_velo: np.ndarray,
+    image_size: tuple[int, int],
+    depth_kind: str = "velodyne_x",
+) -> np.ndarray:
+    """Sparse ground truth float32 [H, W] (0 = unknown) from Velodyne points, as in the module docstring.
+
+    Args:
+        points: [N, >=3] Velodyne x, y, z (further columns ignored).
+        P_image_from_velo: [3, 4] Velodyne -> image projection.
+        image_size: (width, height).
+        depth_kind: "velodyne_x" or "camera_z".
+    """
+    if depth_kind not in DEPTH_KINDS:
+        raise InputError(f"depth_kind must be one of {DEPTH_KINDS}, got {depth_kind!r}")
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise InputError(f"points must be [N, >=3], got {points.shape}")
+    width, height = image_size
+    ahead = points[points[:, 0] >= 0, :3].astype(np.float64)
+    projected = np.concatenate([ahead, np.ones((len(ahead), 1))], axis=1) @ np.asarray(P_image_from_velo).T
+    # As in the reference, z <= 0 is not filtered: it gives non-finite or far-off pixels, or a
+    # negative depth that the last step turns into 0.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cols = np.round(projected[:, 0] / projected[:, 2]) - 1
+        rows = np.round(projected[:, 1] / projected[:, 2]) - 1
+    depth = ahead[:, 0] if depth_kind == "velodyne_x" else projected[:, 2]
+    inside = (cols >= 0) & (rows >= 0) & (cols < width) & (rows < height)
+    pixel = rows[inside].astype(np.int64) * width + cols[inside].astype(np.int64)
+    nearest = np.full(height * width, np.inf)
+    np.minimum.at(nearest, pixel, depth[inside])
+    nearest[np.isinf(nearest)] = 0.0
+    return np.maximum(nearest, 0.0).reshape(height, width).astype(np.float32)
+
+
+def garg_crop(shape: tuple[int, int]) -> np.ndarray:
+    """bool [H, W]: True on rows [int(0.40810811 H), int(0.99189189 H)), cols [int(0.03594771 W),
+    int(0.96405229 W)) (truncated as the reference's `astype(np.int32)`; 375 x 1242: [153, 371) x [44, 1197))."""
+    height, width = shape
+    top, bottom, left, right = (int(fraction * size) for fraction, size in
+                                zip(GARG_CROP, (height, height, width, width)))
+    mask = np.zeros((height, width), dtype=bool)
+    mask[top:bottom, left:right] = True
+    return mask
+
+
+# ------------------------------------------------------------------ gt cache
+def read_gt_cache(path: Path, count: int, split_file: Path) -> np.ndarray:
+    """The `data` array of a Monodepth2-style gt_depths.npz holding `count` maps.
+
+    Loading unpickles the object array: only read a cache you made or trust, since a crafted
+    pickle can run code.
+
+    Raises:
+        FormatError: naming the file when it is not such an archive or its length differs.
+    """
+    try:
+        with np.load(path, allow_pickle=True) as archive:
+            data = archive["data"]
+    # Unpickling a damaged or foreign file can raise almost anything.
+    except Exception as error:
+        raise FormatError(f"{path}: not a gt_depths.npz with a 'data' array ({error})") from error
+    if data.ndim not in (1, 3) or (data.ndim == 1 and data.dtype != object):
+        raise FormatError(f"{path}: 'data' must be an object array of [H, W] maps or one [N, H, W] "
+                          f"array, got {data.dtype} {data.shape}")
+    if len(data) != count:
+        raise FormatError(f"{path}: {len(data)} depth maps for the {count} images of {split_file}")
+    return data
+
+
+def cached_map(data: np.ndarray, index: int, shape: tuple[int, int], path: Path) -> np.ndarray:
+    """Map `index` of a gt cache as float32 [H, W], checked against the image's `shape`."""
+    try:
+        depth = np.asarray(data[index], dtype=np.float32)
+    except (TypeError, ValueError) as error:
+        raise FormatError(f"{path}: entry {index} is not a numeric depth map ({error})") from error
+    if depth.shape != tuple(shape):
+        raise FormatError(f"{path}: entry {index} is {depth.shape}, the image is {tuple(shape)}")
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
+def export_gt_cache(benchmark: KittiEigen, path: str | os.PathLike, progress: Progress | None = None) -> int:
+    """Writes gt_depths.npz (Monodepth2's layout) from the Velodyne scans of every sample; the count.
+
+    Key `data`: an object array of float32 [H, W] maps in split order. Written atomically (a
+    temporary file beside `path`, then rename). `progress(done, total)` follows each map.
+    """
+    names = benchmark.names()
+    maps = np.empty(len(names), dtype=object)
+    for index, name in enumerate(names):
+        maps[index] = benchmark.velodyne_depth(name)
+        if progress:
+            progress(index + 1, len(names))
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, data=maps)
+    write_bytes_atomic(path, buffer.getvalue())
+    return len(names)
+
+
+# ------------------------------------------------------------------ benchmark
+class KittiEigen(Benchmark):
+    """KITTI raw images of the Eigen test split with Velodyne (or cached) ground truth."""
+
+    key = "kitti_eigen"
+    title = "KITTI (Eigen test split)"
+
+    def __init__(
+        self,
+        data_dir: str | os.PathLike,
+        split_file: str | os.PathLike | None = None,
+        depth_kind: str = "velodyne_x",
+        gt_cache: str | os.PathLike | None = None,
+        protocol: Protocol | None = None,
+    ):
+        """Args:
+            data_dir: the KITTI raw root (folders named by date).
+            split_file: the split list; default: DEFAULT_SPLIT_FILES in data_dir.
+            depth_kind: "velodyne_x" (legacy protocol) or "camera_z"; ignored when the
+                ground truth comes from `gt_cache`.
+            gt_cache: a gt_depths.npz (see `export_gt_cache`). When the file exists the
+                ground truth is read from it, not from the scans. It is unpickled, so it must
+                be a file you trust. Monodepth2's own export projects every line into camera 2.
+            protocol: default PROTOCOL (1e-3 to 80 m, median scaling, bilinear).
+
+        Raises:
+            InputError: for an unknown depth_kind.
+            FormatError: no split file given and none found in data_dir.
+        """
+        super().__init__(protocol or PROTOCOL)
+        if depth_kind not in DEPTH_KINDS:
+            raise InputError(f"depth_kind must be one of {DEPTH_KINDS}, got {depth_kind!r}")
+        self.root = Path(data_dir)
+        self.split_file = Path(split_file) if split_file else find_split_file(self.root)
+        self.depth_kind = depth_kind
+        self.gt_cache = Path(gt_cache) if gt_cache else None
+        self._entries: dict[str, SplitEntry] | None = None
+        self._positions: dict[str, int] = {}
+        self._calibrations: dict[tuple[str, int], CameraCalibration] = {}
+        self._cache_data: np.ndarray | None = None
+
+    def names(self) -> list[str]:
+        return list(self._split())
+
+    def load(self, name: str) -> Sample:
+        entry = self._entry(name)
+        calibration = self._calibration(entry)
+        image_path = self._image_path(entry)
+        image = read_image_uint8(image_path)
+        width, height = calibration.image_size
+        if image.shape[:2] != (height, width):
+            raise FormatError(f"{image_path}: image is {image.shape[1]}x{image.shape[0]}, S_rect_02 of "
+                              f"{entry.date} says {width}x{height}")
+        if self.gt_cache is not None and self.gt_cache.is_file():
+            depth = cached_map(self._cache(), self._positions[name], (height, width), self.gt_cache)
+        else:
+            depth = self.velodyne_depth(name)
+        return Sample(name=name, image=image, depth=depth, mask=(depth > 0) & garg_crop(depth.shape),
+                      K=calibration.K.copy())
+
+    def velodyne_depth(self, name: str) -> np.ndarray:
+        """Ground truth float32 [H, W] of `name` projected from its scan (never from the cache)."""
+        entry = self._entry(name)
+        scan = entry.folder(self.root) / "velodyne_points" / "data" / f"{entry.frame:010d}.bin"
+        calibration = self._calibration(entry)
+        return velodyne_depth_map(read_velodyne_points(scan), calibration.P_image_from_velo,
+                                  calibration.image_size, self.depth_kind)
+
+    def _split(self) -> dict[str, SplitEntry]:
+        if self._entries is None:
+            self._entries = {entry.name: entry for entry in read_eigen_split(self.split_file)}
+            self._positions = {name: index for index, name in enumerate(self._entries)}
+        return self._entries
+
+    def _entry(self, name: str) -> SplitEntry:
+        if name not in self._split():
+            raise FormatError(f"{self.split_file}: does not list {name!r}")
+        return self._split()[name]
+
+    def _calibration(self, entry: SplitEntry) -> CameraCalibration:
+        key = (entry.date, entry.camera)
+        if key not in self._calibrations:
+            self._calibrations[key] = read_camera_calibration(self.root / entry.date, entry.camera)
+        return self._calibrations[key]
+
+    def _image_path(self, entry: SplitEntry) -> Path:
+        folder = entry.folder(self.root) / f"image_0{entry.camera}" / "data"
+        candidates = [folder / f"{entry.frame:010d}{suffix}" for suffix in IMAGE_SUFFIXES]
+        for path in candidates:
+            if path.is_file():
+                return path
+        raise FormatError(f"{candidates[0]}: missing (image; {candidates[1].name} not found either)")
+
+    def _cache(self) -> np.ndarray:
+        if self._cache_data is None:
+            self._cache_data = read_gt_cache(self.gt_cache, len(self._split()), self.split_file)
+        return self._cache_data
