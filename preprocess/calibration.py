@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from rmd_tf.errors import FormatError, InputError
+from rmd_tf.fileio import read_text_lines
 from rmd_tf.geometry import pose_matrix
 
 # Largest accepted max |R^T R - I| of a rotation read from a file (values have ~7 digits).
@@ -293,10 +294,7 @@ def _mannequin_frame(line: str, where: str) -> tuple[int, np.ndarray]:
 
 # ------------------------------------------------------------------- shared
 def _read_lines(path: Path) -> list[str]:
-    try:
-        return path.read_bytes().decode("utf-8").splitlines()
-    except UnicodeDecodeError as error:
-        raise FormatError(f"{path}: not UTF-8 text (byte {error.start})") from error
+    return read_text_lines(path)
 
 
 def _parse_numbers(tokens: list[str], where: str) -> np.ndarray:

@@ -187,7 +187,18 @@ def sparse_views(reconstruction: pycolmap.Reconstruction) -> dict[str, SparseVie
 
     Lens distortion of an estimated SIMPLE_RADIAL camera is ignored (K only): the
     warp is pinhole. Give the intrinsics to `reconstruct` to get a PINHOLE model.
+
+    Raises:
+        FormatError: for a model that refers to missing points or cameras, or whose image
+            names are not UTF-8 (an imported model that pycolmap read without complaint).
     """
+    try:
+        return _sparse_views(reconstruction)
+    except (KeyError, IndexError, UnicodeDecodeError, RuntimeError, ValueError) as error:
+        raise FormatError(f"inconsistent COLMAP model: {type(error).__name__}: {error}") from error
+
+
+def _sparse_views(reconstruction: pycolmap.Reconstruction) -> dict[str, SparseView]:
     points = reconstruction.points3D
     views = {}
     for image_id in sorted(reconstruction.reg_image_ids()):

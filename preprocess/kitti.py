@@ -30,6 +30,7 @@ from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.data.manifest import PairRecord
 from rmd_tf.errors import FormatError
+from rmd_tf.fileio import read_text_lines
 from rmd_tf.image_io import read_rgb
 
 FLAGS = flags.FLAGS
@@ -52,7 +53,7 @@ def define_flags() -> None:
 def read_split(path: Path) -> dict[str, list[int]]:
     """Drive folder ('<date>/<drive>') -> sorted frame indices of a split file."""
     frames = defaultdict(set)
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    for number, line in enumerate(read_text_lines(path), 1):
         parts = line.split()
         if not parts:
             continue

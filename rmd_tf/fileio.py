@@ -1,4 +1,4 @@
-"""Atomic file writes: a temporary file beside the target, then `os.replace`.
+"""File helpers: atomic writes (a temporary file beside the target, then `os.replace`) and text reading.
 
 An interrupted run leaves either the old file or the new one, never a truncated one.
 """
@@ -8,6 +8,8 @@ from __future__ import annotations
 import os
 import uuid
 from pathlib import Path
+
+from rmd_tf.errors import FormatError
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
@@ -29,3 +31,20 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Writes UTF-8 `text` with '\\n' line ends to `path` atomically."""
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def read_text_lines(path: str | os.PathLike) -> list[str]:
+    """The lines of a UTF-8 text file.
+
+    Raises:
+        FormatError: naming the file when it is missing, not a file, or not UTF-8.
+    """
+    path = Path(path)
+    try:
+        return path.read_bytes().decode("utf-8").splitlines()
+    except FileNotFoundError as error:
+        raise FormatError(f"{path}: missing") from error
+    except IsADirectoryError as error:
+        raise FormatError(f"{path}: a folder, not a text file") from error
+    except UnicodeDecodeError as error:
+        raise FormatError(f"{path}: not UTF-8 text (byte {error.start})") from error

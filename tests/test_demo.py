@@ -10,7 +10,8 @@ import pytest
 import tensorflow as tf
 
 TINY = ["--max_steps=2", "--minutes=0", "--height=64", "--width=96", "--batch_size=2", "--stereo_pairs=2",
-        "--sequences=1", "--sequence_frames=8", "--test_scenes=1", "--examples=1"]
+        "--sequences=1", "--sequence_frames=8", "--test_scenes=1", "--examples=1",
+        "--bn_recalibration_batches=2"]
 
 
 def demo(workspace, *args):

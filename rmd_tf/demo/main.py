@@ -70,6 +70,8 @@ def define_flags() -> None:
     flags.DEFINE_enum("precision", "auto", ["auto", "float32", "mixed_bfloat16", "mixed_float16"],
                       "Training precision (auto: bf16 on CPUs with AMX/AVX512-BF16).")
     flags.DEFINE_integer("seed", 0, "Seed of the scenes, the initialisation and the data order.")
+    flags.DEFINE_integer("bn_recalibration_batches", 50, "Batches over which batch-norm statistics are "
+                         "recomputed for the final weights (0: keep the moving averages).")
     flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per depth range.")
     flags.DEFINE_integer("sequences", 3, "Moving-camera sequences per depth range.")
     flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.")
@@ -90,6 +92,7 @@ class TrainingOptions:
     encoder_weights: str = "none"
     precision: str = "auto"
     seed: int = 0
+    bn_recalibration_batches: int = 50
 
 
 def train_model(run_dir: Path, manifests: list[Path], options: TrainingOptions, scale_transform: bool = True,
@@ -106,7 +109,7 @@ def train_model(run_dir: Path, manifests: list[Path], options: TrainingOptions, 
         max_steps=options.max_steps, max_minutes=options.minutes, learning_rate=options.learning_rate,
         encoder_weights=options.encoder_weights, precision=options.precision, seed=options.seed,
         scale_transform=scale_transform, checkpoint_every_steps=100, summary_every_steps=5,
-        image_summary_every_steps=200,
+        image_summary_every_steps=200, bn_recalibration_batches=options.bn_recalibration_batches,
     )
     summary_path = run_dir / TRAINING_SUMMARY
     start = time.monotonic()
@@ -267,7 +270,8 @@ def main(argv) -> int:
     size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
                     FLAGS.render_height, FLAGS.render_width)
     options = TrainingOptions(FLAGS.height, FLAGS.width, FLAGS.batch_size, FLAGS.max_steps, FLAGS.minutes,
-                              FLAGS.learning_rate, FLAGS.encoder_weights, FLAGS.precision, FLAGS.seed)
+                              FLAGS.learning_rate, FLAGS.encoder_weights, FLAGS.precision, FLAGS.seed,
+                              FLAGS.bn_recalibration_batches)
     timings, clock = {}, time.monotonic()
 
     def lap(stage: str):

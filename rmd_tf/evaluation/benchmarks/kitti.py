@@ -65,7 +65,7 @@ from rmd_tf.evaluation.benchmarks.base import (
     read_image_uint8,
     require_file,
 )
-from rmd_tf.fileio import write_bytes_atomic
+from rmd_tf.fileio import read_text_lines, write_bytes_atomic
 
 PROTOCOL = Protocol(min_depth=1e-3, max_depth=80.0, median_scaling=True, resize="bilinear")
 DEPTH_KINDS = ("velodyne_x", "camera_z")
@@ -137,10 +137,7 @@ def read_eigen_split(path: Path) -> list[SplitEntry]:
             line of neither form, or lists one image twice.
     """
     require_file(path, "split file")
-    try:
-        lines = path.read_bytes().decode("utf-8").splitlines()
-    except UnicodeDecodeError as error:
-        raise FormatError(f"{path}: not UTF-8 text (byte {error.start})") from error
+    lines = read_text_lines(path)
     entries: dict[str, SplitEntry] = {}
     first_line: dict[str, int] = {}
     for number, line in enumerate(lines, start=1):

@@ -39,6 +39,7 @@ from rmd_tf.evaluation.benchmarks.base import (
     read_image_uint8,
     require_file,
 )
+from rmd_tf.fileio import read_text_lines
 
 PROTOCOL = Protocol(min_depth=1e-3, max_depth=10.0, median_scaling=True)
 #: 16-bit depth PNG value per metre.
@@ -81,7 +82,7 @@ def read_frame_list(path: Path) -> list[Frame]:
     """
     require_file(path, "TUM frame list")
     frames, seen = [], set()
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for number, line in enumerate(read_text_lines(path), start=1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
