@@ -136,7 +136,8 @@ def main(argv) -> None:
             key = f"{name}|{st}"
             run_dir = root / "runs" / f"{name.replace('+', '_')}_{'st' if st else 'nost'}"
             print(f"[ablation] {key}: training {FLAGS.steps} steps in {run_dir}", flush=True)
-            train_model(run_dir, training_manifests, options, scale_transform=st)
+            if train_model(run_dir, training_manifests, options, scale_transform=st).get("stopped"):
+                raise SystemExit(f"[ablation] {key}: training was stopped (SIGTERM); rerun the command to continue")
             results[key] = evaluate_run(run_dir, benchmarks)
             write_text_atomic(results_path, json.dumps(results, indent=1))
             print(f"[ablation] {key}: " + ", ".join(

@@ -291,6 +291,10 @@ def main(argv) -> int:
     print(f"[rmd-demo] training for at most {options.minutes:g} min / {options.max_steps} steps", flush=True)
     run_dir = root / "runs" / "demo"
     training = train_model(run_dir, [manifests["stereo"], manifests["video"]], options)
+    if training.get("stopped"):
+        print(f"[rmd-demo] training was stopped (SIGTERM) at step {training['step']}; its checkpoint is "
+              "saved: rerun the same command to continue", flush=True)
+        return 1
     lap("train")
     export = export_model(run_dir, root / "exports" / "demo")
     lap("export")
