@@ -136,5 +136,7 @@ def test_predict_errors_are_clear(tmp_path, exported):
     empty.mkdir()
     result = cli("rmd_tf.predict", f"--model={exported[0]}", f"--input={empty}", f"--output_dir={tmp_path / 'o'}")
     assert result.returncode == 2 and "no images" in result.stderr
-    result = cli("rmd_tf.predict", f"--model={tmp_path}", f"--input={empty}", f"--output_dir={tmp_path / 'o'}")
+    image = tmp_path / "one.png"
+    cv2.imwrite(str(image), np.zeros((8, 8, 3), np.uint8))
+    result = cli("rmd_tf.predict", f"--model={tmp_path}", f"--input={image}", f"--output_dir={tmp_path / 'o'}")
     assert result.returncode == 2 and "neither a SavedModel" in result.stderr

@@ -161,7 +161,7 @@ def test_without_augmentation_images_are_the_resized_inputs(stereo, tmp_path):
 GEOMETRY_CASES = {
     "flip": GeometryParams(True, 1.0, 0.0, 0.0),
     "scale_crop": GeometryParams(False, 1.2, 1.0, 1.0),
-    "scale_crop_inner": GeometryParams(False, 1.13, 0.3, 0.7),
+    "scale_crop_inner": GeometryParams(False, 1.25, 0.3, 0.7),
     "flip_scale_crop": GeometryParams(True, 1.2, 0.5, 0.2),
 }
 
@@ -197,9 +197,9 @@ def test_augmentation_keeps_geometry(request, pair, case):
     tensors = {name: views[name] for name in ("image1", "image2", "depth1")}
     out, K1, K2, T = augment_geometry(tensors, views["K1"], views["K2"], views["T"], params)
     augmented = masked_l1(out["depth1"], out["image1"], out["image2"], K1, K2, T)
-    # Measured (stereo / moving): 0.0086 / 0.0177 without augmentation, 0.0058-0.0086 /
-    # 0.0127-0.0177 augmented (upscaling blurs, so the error drops), 0.022-0.15 for a wrong
-    # update: at least 1.59x the augmented value (K not cropped at a 5 px offset).
+    # A wrong update must raise the error by at least 1.4x. A crop offset of about 5 px
+    # (scale 1.13) was not reliably detectable on the moving pair: across 4 scenes, leaving K
+    # uncropped raised the error by only 1.1-1.4x. So the inner-crop case scales by 1.25.
     assert base < 0.025
     assert augmented < 1.1 * base, (base, augmented)
     # A rectified pair cannot tell a cx or cy error common to both views: it cancels in
