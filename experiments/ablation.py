@@ -32,7 +32,7 @@ from rmd_tf.demo.workspace import (
     write_stereo_rigs,
     write_videos,
 )
-from rmd_tf.evaluation.evaluate import evaluate_benchmark
+from rmd_tf.evaluation.evaluate import evaluate_benchmark, serving_predictor
 from rmd_tf.fileio import write_text_atomic
 
 FLAGS = flags.FLAGS
@@ -75,7 +75,6 @@ def kind_of(image_path: str) -> str:
 
 
 def evaluate_run(run_dir: Path, benchmarks: dict) -> dict:
-    from rmd_tf.demo.main import predictor
     from rmd_tf.export.saved_model import DepthExport
     from rmd_tf.train.restore import load_trained_model
 
@@ -83,7 +82,7 @@ def evaluate_run(run_dir: Path, benchmarks: dict) -> dict:
     module = DepthExport(model, config.height, config.width)
     scores = {}
     for kind in KINDS:
-        result = evaluate_benchmark(benchmarks[f"synthetic_{kind}"], predictor(module), batch_size=8)
+        result = evaluate_benchmark(benchmarks[f"synthetic_{kind}"], serving_predictor(module), batch_size=8)
         scores[kind] = {"mean": result.mean, "per_image": {s.name: s.metrics for s in result.scores}}
     return scores
 

@@ -46,6 +46,7 @@ from rmd_tf.evaluation.benchmarks.middlebury import Middlebury
 from rmd_tf.evaluation.evaluate import (
     BenchmarkResult,
     evaluate_benchmark,
+    serving_predictor,
     write_benchmark_outputs,
 )
 from rmd_tf.evaluation.metrics import METRICS
@@ -163,13 +164,6 @@ def untrained_module(options: TrainingOptions):
     return DepthExport(model, options.height, options.width)
 
 
-def predictor(module):
-    def predict(images: np.ndarray) -> np.ndarray:
-        return module.serve_uint8(tf.constant(images))["relative_depth"].numpy()[..., 0]
-
-    return predict
-
-
 def test_benchmarks(root: Path, size: DataSize, seed: int) -> dict:
     folders = write_test_scenes(root, size, seed)
     benchmarks = {}
@@ -184,7 +178,7 @@ def test_benchmarks(root: Path, size: DataSize, seed: int) -> dict:
 def evaluate_all(benchmarks: dict, module, output_dir: Path) -> list[BenchmarkResult]:
     results = []
     for benchmark in benchmarks.values():
-        result = evaluate_benchmark(benchmark, predictor(module), batch_size=8)
+        result = evaluate_benchmark(benchmark, serving_predictor(module), batch_size=8)
         write_benchmark_outputs(result, output_dir)
         results.append(result)
     return results
@@ -196,7 +190,7 @@ def example_rows(benchmarks: dict, module, per_range: int) -> list:
         names = benchmark.names()[: 1 if key == "middlebury" else per_range]
         for name in names:
             sample = benchmark.load(name)
-            depth = predictor(module)(sample.image[None])[0]
+            depth = serving_predictor(module)(sample.image[None])[0]
             rows.append((name, sample.image, depth, sample.depth, sample.mask & (sample.depth > 0)))
     return rows
 

@@ -109,7 +109,8 @@ def write_stereo_rigs(root: Path, size: DataSize, seed: int) -> dict:
     stereo, truth = datasets / "synthetic_stereo", datasets / "synthetic_stereo_gt"
     if _done(stereo):
         return json.loads((stereo / DONE_FILE).read_text())
-    _fresh(stereo), _fresh(truth)
+    _fresh(stereo)
+    _fresh(truth)
     for kind in KINDS:
         date = RIG_DATES[kind]
         drive = stereo / date / f"{date}_drive_0001_sync"
@@ -135,7 +136,8 @@ def write_videos(root: Path, size: DataSize, seed: int) -> dict:
     videos, truth = datasets / "synthetic_video", datasets / "synthetic_video_gt"
     if _done(videos):
         return json.loads((videos / DONE_FILE).read_text())
-    _fresh(videos), _fresh(truth)
+    _fresh(videos)
+    _fresh(truth)
     K = None
     for kind in KINDS:
         for number in range(size.sequences):

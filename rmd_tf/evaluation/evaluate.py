@@ -30,7 +30,12 @@ import numpy as np
 
 from rmd_tf.errors import FormatError, InputError, RmdError
 from rmd_tf.evaluation.benchmarks.base import Benchmark, Protocol, Sample, resize_to
-from rmd_tf.evaluation.metrics import METRICS, evaluate_image, mean_metrics
+from rmd_tf.evaluation.metrics import (
+    METRICS,
+    evaluate_image,
+    mean_metrics,
+    median_scale,
+)
 from rmd_tf.fileio import write_text_atomic
 
 Predictor = Callable[[np.ndarray], np.ndarray]
@@ -74,6 +79,19 @@ class BenchmarkResult:
         }
 
 
+def serving_predictor(module) -> Predictor:
+    """`predict` for an rmd-export module (a loaded SavedModel or a DepthExport): uint8 images -> depth.
+
+    TensorFlow is imported here, so the rest of this module stays usable without it.
+    """
+    import tensorflow as tf
+
+    def predict(images: np.ndarray) -> np.ndarray:
+        return module.serve_uint8(tf.constant(images))["relative_depth"].numpy()[..., 0]
+
+    return predict
+
+
 def score_sample(sample: Sample, prediction: np.ndarray, protocol: Protocol) -> ImageScore:
     """Metrics of one prediction [H, W] (at image size) against its sample's ground truth."""
     prediction = resize_to(np.asarray(prediction, np.float32), sample.depth.shape, protocol.resize)
@@ -83,9 +101,9 @@ def score_sample(sample: Sample, prediction: np.ndarray, protocol: Protocol) -> 
         raise FormatError(f"{sample.name}: no ground-truth pixel inside the protocol's crop and range")
     if not np.all(np.isfinite(prediction[valid])) or np.any(prediction[valid] <= 0):
         raise InputError(f"{sample.name}: the prediction has non-finite or non-positive depth")
-    scale = float(np.median(sample.depth[valid]) / np.median(prediction[valid])) if protocol.median_scaling else 1.0
+    scale = median_scale(prediction[valid], sample.depth[valid]) if protocol.median_scaling else 1.0
     metrics = evaluate_image(
-        prediction, sample.depth, valid, median_scaling=protocol.median_scaling,
+        prediction * scale, sample.depth, valid, median_scaling=False,
         min_depth=protocol.min_depth, max_depth=protocol.max_depth,
     )
     return ImageScore(sample.name, metrics, int(valid.sum()), scale)

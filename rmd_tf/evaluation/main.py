@@ -28,8 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import tensorflow as tf
 from absl import flags, logging
 
 from rmd_tf.cli import run_app
@@ -43,6 +41,7 @@ from rmd_tf.evaluation.benchmarks import (
 from rmd_tf.evaluation.evaluate import (
     BenchmarkResult,
     evaluate_benchmark,
+    serving_predictor,
     write_benchmark_outputs,
 )
 from rmd_tf.evaluation.tables import report_markdown
@@ -141,15 +140,6 @@ def open_benchmark(key: str, data_dir: Path | None) -> Benchmark:
     return benchmark
 
 
-def make_predictor(module):
-    """images uint8 [B, H, W, 3] -> depth [B, H, W] through the serving signature."""
-
-    def predict(images: np.ndarray) -> np.ndarray:
-        return module.serve_uint8(tf.constant(images))["relative_depth"].numpy()[..., 0]
-
-    return predict
-
-
 def training_set_label(model: Path) -> str:
     """'+'-joined datasets of the run's manifests, from flags.json (found through an export's metadata)."""
     from rmd_tf.export.saved_model import METADATA_FILE
@@ -226,7 +216,7 @@ def main(argv) -> int:
 
     module = load_predictor(FLAGS.model, FLAGS.checkpoint or None)
     check_predictor(module)
-    predict = make_predictor(module)
+    predict = serving_predictor(module)
     output_dir = Path(FLAGS.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     labels = (FLAGS.method_name, FLAGS.supervision, FLAGS.training_set or training_set_label(Path(FLAGS.model)))
