@@ -45,6 +45,7 @@ setup(
             "rmd-export=rmd_tf.export.main:run",
             "rmd-predict=rmd_tf.predict:run",
             "rmd-evaluate=rmd_tf.evaluation.main:run",
+            "rmd-bench=rmd_tf.bench.main:run",
             "rmd-validate-manifest=rmd_tf.data.manifest:run",
             "rmd-sfm=preprocess.sfm:run",
             "rmd-kitti=preprocess.kitti:run",

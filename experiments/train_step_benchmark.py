@@ -12,9 +12,9 @@ import time
 
 import keras
 import numpy as np
-import tensorflow as tf
 from absl import app, flags
 
+from rmd_tf.bench.measure import random_batch
 from rmd_tf.model import build_relative_depthnet
 from rmd_tf.train.step import TrainStep
 
@@ -26,24 +26,6 @@ flags.DEFINE_integer("warmup", 2, "Steps excluded (tracing, first allocations)."
 flags.DEFINE_integer("steps", 5, "Timed steps.")
 flags.DEFINE_bool("jit_compile", False, "XLA for the forward and backward pass.")
 FLAGS = flags.FLAGS
-
-
-def random_batch(pairs: int, height: int, width: int) -> dict:
-    rng = np.random.default_rng(0)
-    K = np.array([[0.6 * width, 0, (width - 1) / 2], [0, 0.6 * width, (height - 1) / 2], [0, 0, 1]], np.float32)
-    T = np.eye(4, dtype=np.float32)
-    T[0, 3] = -0.5
-    image1 = rng.random((pairs, height, width, 3), np.float32)
-    batch = {
-        "image1": image1,
-        "image2": np.roll(image1, -8, axis=2),
-        "K1": np.repeat(K[None], pairs, 0),
-        "K2": np.repeat(K[None], pairs, 0),
-        "T_2_from_1": np.repeat(T[None], pairs, 0),
-        "median_depth1": np.full(pairs, 10.0, np.float32),
-        "median_depth2": np.full(pairs, 10.0, np.float32),
-    }
-    return {key: tf.constant(value) for key, value in batch.items()}
 
 
 def main(argv):

@@ -8,8 +8,11 @@ Layout under the job's output folder (see WORKSPACE.md):
     report.json                  scenes and images processed, dropped and why, point counts
 
 A rerun skips scenes whose result says "done" and redoes failed or unfinished
-ones. The manifest and report are rewritten only after all scenes ran, each
-atomically, so an interrupted run never leaves a manifest that looks complete.
+ones. A run with scenes to do first removes the manifest and report of an
+earlier run, and writes new ones only after all scenes ran, each atomically:
+a manifest exists only when the run that wrote it finished, so an interrupted
+run never leaves one that looks complete (nothing is lost: each finished
+scene's records are in its result.json).
 """
 
 from __future__ import annotations
@@ -95,6 +98,9 @@ def run_scenes(
     the other scenes still run.
     """
     output_dir = Path(output_dir)
+    if any(_load_finished(output_dir / "scenes" / scene / RESULT_FILE) is None for scene in scenes):
+        for name in (MANIFEST_FILE, REPORT_FILE):
+            (output_dir / name).unlink(missing_ok=True)
     results = []
     for number, scene in enumerate(scenes, 1):
         scene_dir = output_dir / "scenes" / scene

@@ -78,7 +78,8 @@ def input_files(source: Path) -> list[Path]:
     """The image files to predict (a video is [source]); checked before the model loads.
 
     Raises:
-        FormatError: the input does not exist or is a folder without images.
+        FormatError: the input does not exist, is a folder without images, or is a video
+            whose first frame cannot be read.
     """
     if source.is_dir():
         files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -86,6 +87,8 @@ def input_files(source: Path) -> list[Path]:
             raise FormatError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)})")
         return files
     if source.is_file():
+        if is_video(source):
+            next(video_frames(source, 0.0), None)  # raises FormatError for an unreadable video
         return [source]
     raise FormatError(f"{source}: no such image, folder or video")
 
@@ -161,12 +164,12 @@ def main(argv) -> int:
     module = load_predictor(FLAGS.model)
     check_predictor(module)
     output_dir = Path(FLAGS.output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
     done, failed, pending = 0, [], []
 
     def flush():
         nonlocal done
         if pending:
+            output_dir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
             depths = predict_batch(module, np.stack([p[1] for p in pending]), [p[0] for p in pending])
             for (stem, image), depth in zip(pending, depths):
                 write_outputs(output_dir, stem, image, depth)

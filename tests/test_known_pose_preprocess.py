@@ -83,8 +83,11 @@ def test_kitti_app_end_to_end(tmp_path, kitti_like_pairs):
     for index, frame in enumerate(kitti_like_pairs):
         write_rgb(root / date / drive / "image_02" / "data" / f"{index:010d}.png", frame.image1)
         write_rgb(root / date / drive / "image_03" / "data" / f"{index:010d}.png", frame.image2)
+    blank = np.full_like(pair.image1, 0.5)  # texture-less: no correspondences to triangulate
+    for camera in ("image_02", "image_03"):
+        write_rgb(root / date / drive / camera / "data" / "0000000005.png", blank)
     split = tmp_path / "split.txt"
-    split.write_text(f"{date}/{drive} 0 l\n{date}/{drive} 1 r\n{date}/{drive} 7 l\n")
+    split.write_text(f"{date}/{drive} 0 l\n{date}/{drive} 1 r\n{date}/{drive} 5 l\n{date}/{drive} 7 l\n")
     out = tmp_path / "manifests" / "kitti"
     result = run_app("preprocess.kitti", f"--kitti_root={root}", f"--split_file={split}", f"--output_dir={out}")
     assert result.returncode == 0, result.stderr[-2000:]
@@ -98,8 +101,10 @@ def test_kitti_app_end_to_end(tmp_path, kitti_like_pairs):
         assert 0.5 * true_median < record.median_depth1 < 2.0 * true_median
     report = json.loads((out / "report.json").read_text())
     dropped = report["per_scene"][0]["dropped"]
-    assert list(dropped) == [f"{date}/{drive}/image_02/data/0000000007.png"]
-    assert "missing" in next(iter(dropped.values()))
+    prefix = f"{date}/{drive}/image_02/data"
+    assert sorted(dropped) == [f"{prefix}/0000000005.png", f"{prefix}/0000000007.png"]
+    assert "good sparse points" in dropped[f"{prefix}/0000000005.png"]
+    assert "missing" in dropped[f"{prefix}/0000000007.png"]
 
 
 def mannequin_text(sequence):

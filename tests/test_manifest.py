@@ -207,6 +207,21 @@ def break_file(root, name: str, kind: str) -> None:
         path.write_bytes(path.read_bytes()[:60])
 
 
+def rewrite(name: str, pixels: np.ndarray):
+    """Replaces the record's image `name` (keeping its path and size) with `pixels`."""
+
+    def apply(r, root):
+        path = root / getattr(r, name)
+        assert cv2.imwrite(str(path), pixels), path
+
+    return apply
+
+
+GRAY = np.full((HEIGHT, WIDTH), 128, np.uint8)
+SIXTEEN_BIT = np.full((HEIGHT, WIDTH, 3), 40000, np.uint16)
+RGBA = np.full((HEIGHT, WIDTH, 4), 200, np.uint8)
+
+
 def set_value(name: str, value):
     return lambda r, root: setattr(r, name, value)
 
@@ -244,6 +259,10 @@ BAD_RECORDS = [
     ("size mismatch", set_value("width", WIDTH + 1), "image1", "on disk"),
     ("jpeg size", lambda r, root: write_image(root / r.image2, WIDTH, 16), "image2", "16x16"),
     ("negative point count", set_value("num_points1", -3), "num_points1", "non-negative"),
+    ("grayscale PNG", rewrite("image1", GRAY), "image1", "grayscale"),
+    ("grayscale JPEG", rewrite("image2", GRAY), "image2", "grayscale"),
+    ("16-bit PNG", rewrite("image1", SIXTEEN_BIT), "image1", "16-bit"),
+    ("RGBA PNG", rewrite("image1", RGBA), "image1", "RGBA"),
 ]
 
 
@@ -298,6 +317,36 @@ def test_image_checks_need_a_root(tmp_path):
         mf.validate_manifest(manifest)
     break_file(tmp_path, manifest.pairs[0].image1, "missing")
     assert mf.validate_manifest(manifest, check_images=False) == []
+
+
+@pytest.mark.parametrize("decode", [False, True], ids=["header", "decoded"])
+def test_pixel_formats_are_found_from_the_header_and_by_decoding(tmp_path, decode):
+    manifest = good_manifest(tmp_path, 4)
+    for index, pixels in enumerate([GRAY, SIXTEEN_BIT, RGBA]):
+        rewrite("image1", pixels)(manifest.pairs[index], tmp_path)
+    problems = mf.validate_manifest(manifest, root=tmp_path, decode=decode)
+    assert [(p.index, p.field) for p in problems] == [(0, "image1"), (1, "image1"), (2, "image1")]
+    assert ["grayscale" in problems[0].message, "16-bit" in problems[1].message, "RGBA" in problems[2].message] == [
+        True, True, True
+    ]
+
+
+def test_a_palette_png_is_colour_and_accepted(tmp_path):
+    from PIL import Image  # scikit-image's dependency; OpenCV writes no palette PNGs
+
+    manifest = good_manifest(tmp_path, 1)
+    pixels = np.random.default_rng(1).integers(0, 255, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+    Image.fromarray(pixels).quantize(16).save(tmp_path / manifest.pairs[0].image1)
+    assert (tmp_path / manifest.pairs[0].image1).read_bytes()[25] == 3  # IHDR colour type: palette
+    assert mf.validate_manifest(manifest, root=tmp_path) == []
+
+
+def test_images_smaller_than_the_training_size_are_named(tmp_path):
+    manifest = good_manifest(tmp_path, 2)
+    assert mf.validate_manifest(manifest, root=tmp_path, min_size=(HEIGHT, WIDTH)) == []
+    problems = mf.validate_manifest(manifest, root=tmp_path, min_size=(HEIGHT, WIDTH + 16))
+    assert [(p.index, p.field) for p in problems] == [(0, "height"), (1, "height")]
+    assert "smaller than the training size 32x8" in problems[0].message
 
 
 def test_decode_catches_a_truncated_png(tmp_path):

@@ -66,14 +66,35 @@ def check_one_step_updates_the_weights(compiled_step, rng):
     assert int(compiled_step.optimizer.iterations.numpy()) == 1
 
 
-def test_a_non_finite_step_changes_nothing(compiled_step, rng):
+def nan_median(batch):
+    return {**batch, "median_depth1": batch["median_depth1"] * np.nan}
+
+
+def zero_median(batch):
+    return {**batch, "median_depth2": batch["median_depth2"] * 0.0}
+
+
+def nan_pose(batch):
+    return {**batch, "T_2_from_1": batch["T_2_from_1"] * np.nan}
+
+
+def infinite_pixel(batch):
+    image = batch["image1"].numpy()
+    image[0, 3, 5, 1] = np.inf
+    return {**batch, "image1": tf.constant(image)}
+
+
+# What slipped past validation. A zero μ gives a finite loss (the warp clamps depths): only the
+# step's own check of its inputs stops that update.
+@pytest.mark.parametrize("corrupt", [nan_median, zero_median, nan_pose, infinite_pixel],
+                         ids=["NaN mu", "zero mu", "NaN pose", "inf pixel"])
+def test_a_bad_batch_changes_nothing(compiled_step, rng, corrupt):
     model = compiled_step.model
     compiled_step(make_batch(rng))
     trainable = snapshot(model.trainable_variables)
     statistics = snapshot(model.non_trainable_variables)
     iterations = int(compiled_step.optimizer.iterations.numpy())
-    # A NaN μ slipped past validation: the loss is NaN.
-    logs = compiled_step(make_batch(rng, median=np.nan))
+    logs = compiled_step(corrupt(make_batch(rng)))
     assert not bool(logs["finite"])
     for before, variable in zip(trainable, model.trainable_variables):
         np.testing.assert_array_equal(before, variable.numpy())

@@ -142,7 +142,7 @@ def test_repeated_non_finite_steps_stop_the_run(manifest, tmp_path):
         trainer.step_fn = lambda batch: {"finite": tf.constant(False), "loss": tf.constant(np.nan)}
 
     trainer._build = build_with_failing_steps
-    with pytest.raises(TrainingError, match="3 consecutive non-finite steps"):
+    with pytest.raises(TrainingError, match="3 consecutive skipped steps"):
         trainer.run()
     assert int(trainer.nonfinite_steps.numpy()) == 3
     assert trainer.step == 0

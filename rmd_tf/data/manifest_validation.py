@@ -1,8 +1,14 @@
 """Validation of manifests: every problem of every record, found in one pass.
 
 `validate_manifest` checks values (finite, well-formed intrinsics and poses, μ > 0) and, when
-asked, that each image exists, is an image and has the record's size. `require_valid` turns the
-problems into one `ManifestError`. `rmd_tf.data.manifest` re-exports all four names.
+asked, that each image exists, is an 8-bit colour image (RGB or palette PNG, colour JPEG) of the
+record's size, and is not smaller than the training size. `require_valid` turns the problems into
+one `ManifestError`. `rmd_tf.data.manifest` re-exports all four names.
+
+Grayscale, 16-bit and alpha-channel images are problems rather than silently converted: in an
+image slot they are almost always a mistake upstream (a depth map or mask in place of the photo,
+a composited frame whose transparent pixels hold no colour), and the photometric loss would train
+on them without complaint.
 """
 
 from __future__ import annotations
@@ -59,15 +65,19 @@ def validate_manifest(
     root: str | os.PathLike | None = None,
     check_images: bool = True,
     decode: bool = False,
+    min_size: tuple[int, int] | None = None,
 ) -> list[Problem]:
     """Checks every record and returns all problems found (empty when the manifest is valid).
 
     Args:
         manifest: what to check.
         root: directory the image paths are relative to; defaults to the manifest's own.
-        check_images: check that each image exists, is not empty, is an image and has the
-            record's size. PNG sizes come from the file header (cheap); other formats are decoded.
+        check_images: check that each image exists, is not empty, is an 8-bit colour image
+            and has the record's size. PNG sizes and pixel formats come from the file header
+            (cheap); other formats are decoded.
         decode: decode every image fully, which also catches truncated files (slow).
+        min_size: (H, W) training size; a record whose images are smaller in either
+            dimension is a problem (they would be upsampled).
 
     Raises:
         InputError: when images are to be checked and no root is known.
@@ -83,6 +93,12 @@ def validate_manifest(
     checked: dict[Path, str | tuple[int, int]] = {}  # images shared by several pairs are read once
     for index, record in enumerate(manifest.pairs):
         found = _value_problems(record)
+        if min_size is not None and _is_smaller(record, min_size):
+            message = (
+                f"images are {record.width}x{record.height} (WxH), smaller than the training size "
+                f"{min_size[1]}x{min_size[0]}: train at a smaller --height/--width or drop the record"
+            )
+            found.append(("height", message))
         for name in ("image1", "image2"):
             messages = _image_problems(record, name, root, check_images, decode, checked)
             found += [(name, message) for message in messages]
@@ -92,10 +108,13 @@ def validate_manifest(
 
 
 def require_valid(
-    manifest: Manifest, root: str | os.PathLike | None = None, check_images: bool = True
+    manifest: Manifest,
+    root: str | os.PathLike | None = None,
+    check_images: bool = True,
+    min_size: tuple[int, int] | None = None,
 ) -> None:
     """Raises `ManifestError` listing every problem of `manifest`, if it has any."""
-    problems = validate_manifest(manifest, root, check_images)
+    problems = validate_manifest(manifest, root, check_images, min_size=min_size)
     if problems:
         raise ManifestError(problems, manifest.path)
 
@@ -206,23 +225,49 @@ def _inspect_image(file: Path, decode: bool) -> str | tuple[int, int]:
         return f"not a regular file: {file}"
     if file.stat().st_size == 0:
         return f"file is empty (0 bytes): {file}"
-    size = None if decode else _png_size(file)
-    if size is None:
+    header = None if decode else _png_header(file)
+    if header is not None:
+        width, height, bit_depth, colour_type = header
+        kind = _PNG_COLOUR_TYPES.get(colour_type)
+        if kind is None:
+            return f"PNG header has an invalid colour type {colour_type}: {file}"
+    else:
         image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
         if image is None:
             return f"cannot be decoded as an image: {file}"
-        size = (image.shape[1], image.shape[0])
-    return size
+        height, width = image.shape[:2]
+        bit_depth = 8 * image.dtype.itemsize
+        channels = 1 if image.ndim == 2 else image.shape[2]
+        kind = {1: "grayscale", 2: "grayscale with alpha", 3: "RGB", 4: "RGBA"}.get(channels, "?")
+    if kind not in ("RGB", "palette") or bit_depth != 8:
+        return (
+            f"is {bit_depth}-bit {kind}; training reads 8-bit colour (RGB) images (a depth "
+            f"map or mask in an image slot? if it is the photo, convert it): {file}"
+        )
+    return (width, height)
 
 
-def _png_size(file: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG header; None for other formats or a broken header."""
+# PNG IHDR colour types and what they hold.
+_PNG_COLOUR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale with alpha", 6: "RGBA"}
+
+
+def _png_header(file: Path) -> tuple[int, int, int, int] | None:
+    """(width, height, bit depth, colour type) from a PNG header; None for other formats or a broken header."""
     with open(file, "rb") as handle:
-        head = handle.read(24)
-    if head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        head = handle.read(26)
+    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
         return None
     width, height = struct.unpack(">II", head[16:24])
-    return (width, height) if width and height else None
+    if not (width and height):
+        return None
+    bit_depth = head[24] if head[25] != 3 else 8  # palette entries are 8-bit RGB whatever the index depth
+    return width, height, bit_depth, head[25]
+
+
+def _is_smaller(record: PairRecord, min_size: tuple[int, int]) -> bool:
+    if not (_is_int(record.height) and _is_int(record.width)):
+        return False  # reported as a value problem
+    return record.height < min_size[0] or record.width < min_size[1]
 
 
 def _is_number(value: object) -> bool:

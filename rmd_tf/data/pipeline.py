@@ -137,7 +137,10 @@ def records_to_tensors(
 
 
 def load_checked_records(
-    source: Manifest | str | os.PathLike, skip_bad_records: bool = False, check_images: bool = True
+    source: Manifest | str | os.PathLike,
+    skip_bad_records: bool = False,
+    check_images: bool = True,
+    min_size: tuple[int, int] | None = None,
 ) -> dict[str, np.ndarray]:
     """Reads and validates a manifest, then `records_to_tensors` of the records served.
 
@@ -146,6 +149,7 @@ def load_checked_records(
         skip_bad_records: drop records with problems (each logged with its problems) instead of
             refusing the manifest. Manifest-wide problems, or no good record left, still raise.
         check_images: also check the image files (see `validate_manifest`).
+        min_size: (H, W) training size; smaller records are problems.
 
     Raises:
         ManifestError: listing every problem, when the manifest cannot be served.
@@ -154,7 +158,7 @@ def load_checked_records(
     manifest = source if isinstance(source, Manifest) else read_manifest(source)
     if manifest.root is None:
         raise InputError(f"manifest {manifest.dataset!r} has no path: its image paths are relative")
-    problems = validate_manifest(manifest, check_images=check_images)
+    problems = validate_manifest(manifest, check_images=check_images, min_size=min_size)
     bad = sorted({problem.index for problem in problems if problem.index is not None})
     wide = [problem for problem in problems if problem.index is None]
     if problems and (not skip_bad_records or wide or len(bad) == len(manifest.pairs)):
@@ -249,7 +253,7 @@ def _index_stream(
 def load_view(
     path: tf.Tensor, K: tf.Tensor, height: tf.Tensor, width: tf.Tensor, size: tuple[int, int]
 ) -> tuple[tf.Tensor, tf.Tensor]:
-    """Reads one image (PNG of 8 or 16 bits, or JPEG) and `resize_view`s it to the training size.
+    """Reads one image (8-bit RGB PNG or JPEG, as validated) and `resize_view`s it to the training size.
 
     Args:
         path: string scalar; K: float32 [3, 3] at the stored size; height, width: int32 scalars,
@@ -345,7 +349,8 @@ def make_dataset(
         views_per_scene = [config.views_per_scene] * len(manifests)
     elif len(views_per_scene) != len(manifests):
         raise InputError(f"got {len(views_per_scene)} views_per_scene for {len(manifests)} manifest(s)")
-    loaded = [load_checked_records(m, skip_bad_records, check_images) for m in manifests]
+    size = (config.height, config.width)
+    loaded = [load_checked_records(m, skip_bad_records, check_images, size) for m in manifests]
     offsets = np.cumsum([0] + [len(t["record"]) for t in loaded])
     streams = [
         _index_stream(t, d, int(offsets[d]), views_per_scene[d], config) for d, t in enumerate(loaded)

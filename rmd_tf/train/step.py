@@ -56,13 +56,24 @@ def compute_loss(model: keras.Model, batch: dict, config: LossConfig, training: 
     )
 
 
+def batch_is_valid(batch: dict) -> tf.Tensor:
+    """True when every camera, pose and image value is finite and every μ is finite and > 0.
+
+    A bad value that slipped past the validator (a zero μ, a corrupted pose) need not make the
+    loss non-finite (the warp clamps depths), so the step checks its inputs as well.
+    """
+    checks = [tf.reduce_all(tf.math.is_finite(tf.cast(batch[key], tf.float32))) for key in REQUIRED_KEYS]
+    checks += [tf.reduce_all(batch[key] > 0) for key in ("median_depth1", "median_depth2")]
+    return tf.reduce_all(tf.stack(checks))
+
+
 def _all_finite(tensors) -> tf.Tensor:
     checks = [tf.reduce_all(tf.math.is_finite(t)) for t in tensors if t is not None]
     return tf.reduce_all(tf.stack(checks))
 
 
 class TrainStep:
-    """A compiled training step; a non-finite loss or gradient leaves every variable untouched.
+    """A compiled training step; a bad batch or a non-finite loss or gradient changes no variable.
 
     Works under any `tf.distribute` strategy (build the model and optimizer in
     its scope): each replica computes the loss of its part of the batch and
@@ -122,15 +133,16 @@ class TrainStep:
             scaled = self.optimizer.scale_loss(loss)
         gradients = tape.gradient(scaled, self.model.trainable_variables)
         logs = {name: self._reduce(value) for name, value in result.terms.items()}
-        return loss, gradients, logs
+        return loss, gradients, logs, tf.cast(batch_is_valid(batch), tf.float32)
 
     def _train_step(self, batch) -> dict:
         model, optimizer, strategy = self.model, self.optimizer, self.strategy
         # Batch-norm statistics are updated in the forward pass; keep the old
         # values so that a non-finite step can put them back.
         saved_state = [tf.identity(v.value) for v in model.non_trainable_variables]
-        loss, gradients, logs = strategy.run(self._gradients, args=(batch,))
+        loss, gradients, logs, valid = strategy.run(self._gradients, args=(batch,))
         total = lambda value: strategy.reduce(tf.distribute.ReduceOp.SUM, value, axis=None)  # noqa: E731
+        valid = total(valid) >= strategy.num_replicas_in_sync  # every replica's part is valid
         loss = total(loss)
         gradients = [total(g) for g in gradients]
         logs = {name: total(value) for name, value in logs.items()}
@@ -139,6 +151,7 @@ class TrainStep:
         # With loss scaling an overflowing gradient is normal: the optimizer
         # lowers the scale and skips that update itself.
         finite = tf.math.is_finite(loss) if loss_scaled else _all_finite([loss, *gradients])
+        finite = tf.logical_and(finite, valid)
 
         def apply():
             optimizer.apply(gradients, variables)

@@ -34,7 +34,7 @@ FLAGS_FILE = "flags.json"
 
 
 class TrainingError(RmdError):
-    """Training cannot go on (repeated non-finite steps)."""
+    """Training cannot go on (repeated bad steps, training data that cannot be read)."""
 
 
 def _normalise(image: tf.Tensor) -> tf.Tensor:
@@ -184,6 +184,19 @@ class Trainer:
             remaining = min(remaining, max(60.0 * self.config.max_minutes - elapsed, 0.0))
         return remaining
 
+    def _next_batch(self, iterator):
+        """The next batch; an image that cannot be read ends the run with a checkpoint and its reason."""
+        try:
+            return next(iterator)
+        except (tf.errors.InvalidArgumentError, tf.errors.DataLossError, tf.errors.NotFoundError) as error:
+            saved = self.save()
+            reason = error.message.strip().splitlines()[0] if error.message else type(error).__name__
+            raise TrainingError(
+                f"reading the training data failed after step {self.step}: {reason}. A file changed or "
+                "broke after validation; `rmd-validate-manifest --decode --manifest=...` names it. "
+                f"Checkpoint: {saved}; rerun the same command to resume once it is fixed."
+            ) from error
+
     def _loop(self) -> dict:
         config = self.config
         consecutive_bad, logs = 0, {}
@@ -191,16 +204,21 @@ class Trainer:
         last_log = start
         iterator = iter(self.dataset)
         while self.step < self.max_steps and not (self.stop_requested or self.time_limit_reached):
-            batch = next(iterator)
+            batch = self._next_batch(iterator)
             logs = self.step_fn(batch)
             self.batches_seen.assign_add(1)
             if not bool(logs["finite"]):
                 self.nonfinite_steps.assign_add(1)
                 consecutive_bad += 1
-                logging.warning("non-finite loss or gradient: step skipped (%d in a row)", consecutive_bad)
+                logging.warning(
+                    "bad batch or non-finite loss or gradient: step skipped (%d in a row, %d in all)",
+                    consecutive_bad,
+                    int(self.nonfinite_steps.numpy()),
+                )
                 if consecutive_bad >= config.max_consecutive_nonfinite:
                     raise TrainingError(
-                        f"{consecutive_bad} consecutive non-finite steps at step {self.step}: check the "
+                        f"{consecutive_bad} consecutive skipped steps (bad batch or non-finite loss) at "
+                        f"step {self.step}: check the "
                         "data (μ, poses, images) and the learning rate; the last good checkpoint is "
                         f"{self.manager.latest_checkpoint}"
                     )

@@ -1,0 +1,297 @@
+"""The measurements of `rmd-bench`: device peaks, training step, SavedModel inference, tf.data.
+
+Every timed call ends by fetching one scalar to the host (`.numpy()` of a slice or of the
+loss), which waits for the device without copying a big tensor. --warmup calls (tracing,
+first allocations, autotuning) are excluded; a rate is the work divided by the median of
+the timed calls, its spread the work over the slowest and the fastest call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import resource
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+from rmd_tf.bench.flops import model_forward_flops
+from rmd_tf.data.pipeline import PipelineConfig, benchmark_pipeline, make_dataset
+from rmd_tf.data.synthetic_dataset import write_stereo_dataset
+from rmd_tf.errors import InputError
+from rmd_tf.export.saved_model import export_saved_model
+from rmd_tf.model import build_relative_depthnet
+from rmd_tf.train.components import build_optimizer, cpu_has_bfloat16
+from rmd_tf.train.config import TrainConfig
+from rmd_tf.train.step import TrainStep
+
+# The dtype of the conv peak that a Keras policy's matmuls and convolutions run in.
+POLICY_COMPUTE_DTYPE = {"float32": "float32", "mixed_bfloat16": "bfloat16", "mixed_float16": "float16"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Rate:
+    """Work per second: the median over timed calls, and the slowest and fastest call."""
+
+    median: float
+    low: float
+    high: float
+    seconds_median: float
+
+    @classmethod
+    def from_times(cls, work: float, seconds: list[float]) -> Rate:
+        if not seconds or min(seconds) <= 0:
+            raise InputError(f"need positive call times to make a rate, got {seconds}")
+        median = statistics.median(seconds)
+        return cls(work / median, work / max(seconds), work / min(seconds), median)
+
+
+def time_calls(call: Callable[[], object], warmup: int, repeats: int) -> list[float]:
+    """Seconds of each of `repeats` calls of `call`, after `warmup` untimed calls."""
+    if warmup < 0 or repeats < 1:
+        raise InputError(f"need warmup >= 0 and repeats >= 1, got {warmup} and {repeats}")
+    for _ in range(warmup):
+        call()
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        seconds.append(time.perf_counter() - start)
+    return seconds
+
+
+# ---------------------------------------------------------------- the machine
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far (it never goes down), MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 * 1024 if sys.platform == "darwin" else 1024)  # bytes on macOS, KiB on Linux
+
+
+def gpus() -> list:
+    return tf.config.list_physical_devices("GPU")
+
+
+def compute_device() -> str:
+    """Where the measured tensors live: the first GPU when there is one."""
+    return "/GPU:0" if gpus() else "/CPU:0"
+
+
+def reset_gpu_memory_peak() -> None:
+    if gpus():
+        tf.config.experimental.reset_memory_stats("GPU:0")
+
+
+def gpu_memory_peak_mib() -> float | None:
+    """The first GPU's peak allocated memory since the last reset, MiB (None without a GPU)."""
+    if not gpus():
+        return None
+    return tf.config.experimental.get_memory_info("GPU:0")["peak"] / 2**20
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def describe_device() -> dict:
+    """CPU model and cores, GPUs, library versions: what a rate is only comparable under."""
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    names = [tf.config.experimental.get_device_details(g).get("device_name", g.name) for g in gpus()]
+    return {
+        "cpu_model": cpu_model(),
+        "cpu_cores": os.cpu_count(),
+        "cpu_cores_usable": usable,
+        "cpu_bfloat16": cpu_has_bfloat16(),
+        "gpus": names,
+        # On Ampere and later GPUs float32 matmuls and convolutions run as TF32 when this is on.
+        "tensor_float_32": bool(tf.config.experimental.tensor_float_32_execution_enabled()),
+        "tensorflow": tf.__version__,
+        "keras": keras.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+# ---------------------------------------------------------------------- peaks
+def _chained(operation: Callable, first: tf.Variable, chain: int) -> Callable[[], float]:
+    """A compiled call applying `operation` `chain` times, each to the previous result."""
+
+    @tf.function
+    def run():
+        value = first
+        for _ in range(chain):
+            value = operation(value)
+        return value[(0,) * len(value.shape)]
+
+    return lambda: run().numpy()
+
+
+def conv_peak(shape: tuple[int, ...], dtype: str, chain: int, warmup: int, repeats: int) -> dict:
+    """GFLOP/s of a 3x3 'SAME' convolution, input [N, H, W, C_in] -> C_out channels.
+
+    Args:
+        shape: (N, H, W, C_in, C_out).
+        chain: convolutions per timed call, each of the previous output (needs C_in == C_out);
+            more than one hides the per-call overhead on a fast GPU.
+    """
+    batch, height, width, channels_in, channels_out = shape
+    if chain > 1 and channels_in != channels_out:
+        raise InputError(f"chaining convolutions needs C_in == C_out, got conv shape {shape}")
+    with tf.device(compute_device()):
+        # Variables, not constants: the graph optimiser must not fold the op away. The
+        # scale keeps a chain of convolutions near unit variance.
+        images = tf.Variable(tf.cast(tf.random.normal([batch, height, width, channels_in]), dtype))
+        scale = (9 * channels_in) ** -0.5
+        kernel = tf.Variable(tf.cast(tf.random.normal([3, 3, channels_in, channels_out]) * scale, dtype))
+        call = _chained(lambda x: tf.nn.conv2d(x, kernel, 1, "SAME"), images, chain)
+        seconds = time_calls(call, warmup, repeats)
+    flops = 2 * batch * height * width * channels_out * channels_in * 9 * chain
+    return _peak_record("conv3x3", dtype, f"{batch}x{height}x{width}x{channels_in}->{channels_out}", flops, seconds)
+
+
+def matmul_peak(size: int, dtype: str, chain: int, warmup: int, repeats: int) -> dict:
+    """GFLOP/s of a size x size matrix product (2 · size³ FLOPs), `chain` of them per call."""
+    with tf.device(compute_device()):
+        left = tf.Variable(tf.cast(tf.random.normal([size, size]), dtype))
+        right = tf.Variable(tf.cast(tf.random.normal([size, size]) * size**-0.5, dtype))
+        call = _chained(lambda x: tf.linalg.matmul(x, right), left, chain)
+        seconds = time_calls(call, warmup, repeats)
+    return _peak_record("matmul", dtype, f"{size}x{size}", 2 * size**3 * chain, seconds)
+
+
+def _peak_record(op: str, dtype: str, shape: str, flops: int, seconds: list[float]) -> dict:
+    rate = Rate.from_times(flops / 1e9, seconds)
+    return {
+        "part": "peaks", "op": op, "dtype": dtype, "shape": shape, "flops_per_call": flops,
+        "rate": rate.median, "rate_low": rate.low, "rate_high": rate.high, "unit": "GFLOP/s",
+        "seconds_median": rate.seconds_median,
+    }
+
+
+# ------------------------------------------------------------ training step
+def random_batch(pairs: int, height: int, width: int) -> dict:
+    """A fixed random training batch for `rmd_tf.train.step.TrainStep` (keys: its docstring).
+
+    View 2 is view 1 shifted 8 px left, 0.5 m of baseline, μ = 10 for both views.
+    """
+    rng = np.random.default_rng(0)
+    K = np.array([[0.6 * width, 0, (width - 1) / 2], [0, 0.6 * width, (height - 1) / 2], [0, 0, 1]], np.float32)
+    T = np.eye(4, dtype=np.float32)
+    T[0, 3] = -0.5
+    image1 = rng.random((pairs, height, width, 3), np.float32)
+    batch = {
+        "image1": image1,
+        "image2": np.roll(image1, -8, axis=2),
+        "K1": np.repeat(K[None], pairs, 0),
+        "K2": np.repeat(K[None], pairs, 0),
+        "T_2_from_1": np.repeat(T[None], pairs, 0),
+        "median_depth1": np.full(pairs, 10.0, np.float32),
+        "median_depth2": np.full(pairs, 10.0, np.float32),
+    }
+    return {key: tf.constant(value) for key, value in batch.items()}
+
+
+def train_rate(
+    height: int, width: int, precision: str, jit_compile: bool, pairs: int, warmup: int, repeats: int
+) -> dict:
+    """Images/s (2 per pair) of `rmd-train`'s full step on a random batch, fresh random weights.
+
+    Sets the global Keras policy to `precision`; the caller restores it.
+    """
+    keras.mixed_precision.set_global_policy(precision)
+    keras.utils.set_random_seed(0)
+    config = TrainConfig(height=height, width=width, batch_size=pairs, precision=precision,
+                         jit_compile=jit_compile)
+    model = build_relative_depthnet((height, width))
+    optimizer = build_optimizer(config, warmup + repeats, precision, tf.distribute.get_strategy())
+    step = TrainStep(model, optimizer, config.loss_config(), global_batch_size=pairs, jit_compile=jit_compile)
+    with tf.device(compute_device()):
+        batch = {key: tf.identity(value) for key, value in random_batch(pairs, height, width).items()}
+    skipped = []
+
+    def call():
+        logs = step(batch)
+        logs["loss"].numpy()
+        skipped.append(not bool(logs["finite"].numpy()))
+
+    rate = Rate.from_times(2 * pairs, time_calls(call, warmup, repeats))
+    return {
+        **_rate_fields(rate, "images/s"),
+        # Steps whose loss or gradient was not finite skip the update (normal for the first
+        # steps of loss scaling under mixed_float16), so they are slightly cheaper.
+        "nonfinite_timed_steps": sum(skipped[warmup:]),
+        "model_flops": model_flops_summary(model, height, width),
+    }
+
+
+def model_flops_summary(model: keras.Model, height: int, width: int) -> dict:
+    """`model_forward_flops` without the per-layer records."""
+    counted = model_forward_flops(model, height, width)
+    return {key: value for key, value in counted.items() if key != "layers"}
+
+
+def _rate_fields(rate: Rate, unit: str) -> dict:
+    return {"rate": rate.median, "rate_low": rate.low, "rate_high": rate.high, "unit": unit,
+            "seconds_median": rate.seconds_median}
+
+
+# ------------------------------------------------------------------ inference
+def inference_rate(
+    height: int, width: int, precision: str, batch_size: int, warmup: int, repeats: int
+) -> dict:
+    """Images/s of the exported SavedModel's serving_default signature, loaded with plain TF.
+
+    The model (random weights, built under `precision`) is exported by
+    `rmd_tf.export.saved_model.export_saved_model` at height x width into a temporary
+    folder. The signature includes its resize to the trained size and back (here the same
+    size) and exp(); it runs as exported, without XLA.
+    """
+    keras.mixed_precision.set_global_policy(precision)
+    keras.utils.set_random_seed(0)
+    model = build_relative_depthnet((height, width))
+    with tempfile.TemporaryDirectory() as folder:
+        path = export_saved_model(model, Path(folder) / "model", height, width)
+        serve = tf.saved_model.load(str(path)).signatures["serving_default"]
+        with tf.device(compute_device()):
+            images = tf.random.uniform([batch_size, height, width, 3], seed=0)
+
+        def call():
+            serve(images=images)["relative_depth"][0, 0, 0, 0].numpy()
+
+        rate = Rate.from_times(batch_size, time_calls(call, warmup, repeats))
+    return {**_rate_fields(rate, "images/s"), "model_flops": model_flops_summary(model, height, width)}
+
+
+# ------------------------------------------------------------------- pipeline
+def pipeline_rate(
+    height: int, width: int, pairs: int, synthetic_pairs: int, batches: int, warmup: int, repeats: int
+) -> dict:
+    """Pairs/s of the augmented tf.data pipeline (`rmd_tf.data.pipeline`) in batches of `pairs`.
+
+    Renders `synthetic_pairs` synthetic outdoor stereo pairs at height x width as PNG files
+    (cycled by the pipeline), writes their manifest, and times `benchmark_pipeline` over
+    `batches` batches, `repeats` times, each on a fresh iterator after `warmup` batches.
+    """
+    if synthetic_pairs < 1:
+        raise InputError(f"synthetic_pairs must be >= 1, got {synthetic_pairs}")
+    with tempfile.TemporaryDirectory() as folder:
+        manifest = write_stereo_dataset(folder, "outdoor", list(range(synthetic_pairs)), height, width)
+        config = PipelineConfig(height=height, width=width, batch_size=pairs, augment=True)
+        dataset = make_dataset([manifest], config=config)
+        rates = sorted(benchmark_pipeline(dataset, batches, warmup) for _ in range(repeats))
+    return {"rate": statistics.median(rates), "rate_low": rates[0], "rate_high": rates[-1],
+            "unit": "pairs/s", "batches_per_repeat": batches}
