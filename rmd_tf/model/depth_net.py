@@ -10,7 +10,7 @@ from rmd_tf.model.encoder import ImageNetNormalization, build_encoder
 # (name, output channels) of the decoder stages, coarse to fine, per the supplementary table.
 DECODER_STAGES = ((5, 256), (4, 128), (3, 64), (2, 32), (1, 16))
 # The depth heads start almost at zero so that the initial real depth is μ everywhere.
-HEAD_INITIALIZER = keras.initializers.RandomNormal(stddev=1e-3)
+HEAD_STDDEV = 1e-3  # depth heads start near D_rel = 0
 SIZE_MULTIPLE = 32
 
 
@@ -30,10 +30,11 @@ def _conv_bn_relu(x, channels: int, name: str):
 
 
 def _depth_head(x, name: str):
-    # float32 head: the last layer stays full precision under mixed precision.
-    return keras.layers.Conv2D(
-        1, 3, padding="same", kernel_initializer=HEAD_INITIALIZER, dtype="float32", name=name
-    )(x)
+    # float32 head: the last layer stays full precision under mixed precision. A new initializer
+    # per head, made here: an unseeded one made at import time draws its seed before
+    # keras.utils.set_random_seed runs, so two processes with the same seed started differently.
+    initializer = keras.initializers.RandomNormal(stddev=HEAD_STDDEV)
+    return keras.layers.Conv2D(1, 3, padding="same", kernel_initializer=initializer, dtype="float32", name=name)(x)
 
 
 def _upsample(x, name: str):
