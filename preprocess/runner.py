@@ -98,14 +98,15 @@ def run_scenes(
     the other scenes still run.
     """
     output_dir = Path(output_dir)
-    if any(_load_finished(output_dir / "scenes" / scene / RESULT_FILE) is None for scene in scenes):
+    earlier = {scene: _load_finished(output_dir / "scenes" / scene / RESULT_FILE) for scene in scenes}
+    if any(finished is None for finished in earlier.values()):
         for name in (MANIFEST_FILE, REPORT_FILE):
             (output_dir / name).unlink(missing_ok=True)
     results = []
     for number, scene in enumerate(scenes, 1):
         scene_dir = output_dir / "scenes" / scene
         result_path = scene_dir / RESULT_FILE
-        finished = _load_finished(result_path)
+        finished = earlier[scene]
         if finished is not None:
             logging.info("[%d/%d] %s: finished before, skipped", number, len(scenes), scene)
             results.append(finished)
