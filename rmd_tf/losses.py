@@ -78,8 +78,31 @@ def _reflect_pad(x: tf.Tensor) -> tf.Tensor:
     return tf.pad(x, [[0, 0], [1, 1], [1, 1], [0, 0]], mode="REFLECT")
 
 
+# Both 3x3 filters are separable, and are computed as two 1-D passes. Measured on
+# 2 x 256 x 512 x 3, forward and backward, under XLA (the loss is compiled with it by default)
+# on the 2-core CPU: SSIM with a 3x3 average pool 67 ms, with a 3x1 and a 1x3 pool 34 ms;
+# the smoothness term with a depthwise-convolution Sobel 144 ms, with sums of shifted slices
+# 9.8 ms (XLA fuses slices and adds with the element-wise ops around them; its depthwise
+# convolution and that op's gradient run as separate slow loops). Sums of shifted slices were
+# slower than pooling for SSIM's box filter (147 ms): its five filtered maps do not fuse.
+def _rows3(padded: tf.Tensor, weights: tuple[float, float, float]) -> tf.Tensor:
+    """Σ_a w_a x[i + a, :] over a padded [B, H + 2, W', C]: [B, H, W', C]."""
+    height = tf.shape(padded)[1] - 2
+    return (weights[0] * padded[:, :height] + weights[1] * padded[:, 1 : height + 1]
+            + weights[2] * padded[:, 2 : height + 2])
+
+
+def _cols3(padded: tf.Tensor, weights: tuple[float, float, float]) -> tf.Tensor:
+    """Σ_b w_b x[:, j + b] over a padded [B, H', W + 2, C]: [B, H', W, C]."""
+    width = tf.shape(padded)[2] - 2
+    return (weights[0] * padded[:, :, :width] + weights[1] * padded[:, :, 1 : width + 1]
+            + weights[2] * padded[:, :, 2 : width + 2])
+
+
 def _box3(x: tf.Tensor) -> tf.Tensor:
-    return tf.nn.avg_pool2d(_reflect_pad(x), 3, 1, "VALID")
+    """Mean over each 3x3 neighbourhood, reflect padding, same size as x."""
+    rows = tf.nn.avg_pool2d(_reflect_pad(x), [3, 1], 1, "VALID")
+    return tf.nn.avg_pool2d(rows, [1, 3], 1, "VALID")
 
 
 def ssim(x: tf.Tensor, y: tf.Tensor) -> tf.Tensor:
@@ -94,13 +117,14 @@ def ssim(x: tf.Tensor, y: tf.Tensor) -> tf.Tensor:
 
 
 def sobel_gradients(x: tf.Tensor) -> tuple[tf.Tensor, tf.Tensor]:
-    """Sobel derivatives (∂x, ∂y) of every channel of x [B, H, W, C], divided by 8."""
-    kx = tf.constant([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], x.dtype) / 8.0
-    kernels = tf.stack([kx, tf.transpose(kx)], -1)[:, :, None, :]  # [3, 3, 1, 2]
-    channels = tf.shape(x)[-1]
-    kernels = tf.tile(kernels, [1, 1, channels, 1])  # depthwise: 2 outputs per channel
-    grads = tf.nn.depthwise_conv2d(_reflect_pad(x), kernels, [1, 1, 1, 1], "VALID")
-    return grads[..., 0::2], grads[..., 1::2]
+    """Sobel derivatives (∂x, ∂y) of every channel of x [B, H, W, C], divided by 8.
+
+    ∂x = [1, 2, 1]^T [-1, 0, 1] / 8 (cross-correlation, as a convolution layer), ∂y its
+    transpose, on the reflect-padded input.
+    """
+    padded = _reflect_pad(x)
+    smooth, difference = (0.125, 0.25, 0.125), (-1.0, 0.0, 1.0)
+    return _rows3(_cols3(padded, difference), smooth), _cols3(_rows3(padded, difference), smooth)
 
 
 # -------------------------------------------------------------------- terms

@@ -209,3 +209,13 @@ def test_loss_math_is_float32_for_bfloat16_network_outputs(rng):
     result = losses.total_loss(**inputs)
     assert result.total.dtype == tf.float32
     assert all(value.dtype == tf.float32 for value in result.terms.values())
+
+
+def test_sobel_equals_the_3x3_kernels_as_a_convolution():
+    """The separable shifted-slice Sobel against the plain 3x3 kernels, per channel."""
+    x = np.random.default_rng(1).random((2, 9, 11, 3)).astype(np.float32)
+    kx = np.array([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], np.float32) / 8.0
+    padded = np.pad(x, [(0, 0), (1, 1), (1, 1), (0, 0)], mode="reflect")
+    for kernel, result in zip((kx, kx.T), losses.sobel_gradients(tf.constant(x))):
+        expected = sum(kernel[a, b] * padded[:, a : a + 9, b : b + 11] for a in range(3) for b in range(3))
+        np.testing.assert_allclose(result.numpy(), expected, atol=1e-6)

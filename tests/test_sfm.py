@@ -93,20 +93,27 @@ def test_reconstruction_matches_ground_truth(sfm_run, kind):
 
     # One scale per scene: z_colmap / z_true is the same for every image. The ratio is
     # taken per sparse point (z_true: the rendered depth at its keypoint), then the median.
-    # The ratio of the two medians is noisier on outdoor scenes: their depths are bimodal
-    # (facades near, far plane far) and a few keypoints on occlusion edges, read on the
-    # wrong surface, move a median that sits between the modes by a few percent.
-    point_ratios, median_ratios = [], []
+    point_ratios = []
     for name, index in zip(names, indices):
         view = views[name]
         u, v = np.round(view.pixels).astype(int).T
-        true_depth = sequence.depths[index][v, u]
-        point_ratios.append(np.median(view.depths / true_depth))
-        median_ratios.append(np.median(view.depths) / np.median(true_depth))
-    point_ratios, median_ratios = np.array(point_ratios), np.array(median_ratios)
+        point_ratios.append(np.median(view.depths / sequence.depths[index][v, u]))
+    point_ratios = np.array(point_ratios)
     assert np.max(np.abs(point_ratios / np.median(point_ratios) - 1)) < 0.02
     assert np.median(point_ratios) * scale == pytest.approx(1.0, rel=0.02)
-    assert np.max(np.abs(median_ratios / np.median(median_ratios) - 1)) < 0.07
+
+    # The training scale mu (the median sparse depth), brought into metres with the scene's
+    # scale, is the median of the true depths at the same points, up to 5 percentile ranks.
+    # The check is on ranks, not on the ratio of the medians: outdoor depths are bimodal
+    # (facades near, a far plane at ~125 m) and far points carry triangulation errors of
+    # several percent, so a median that falls in the gap between the modes moves by up to
+    # ~9% between COLMAP runs (it is not deterministic) while its rank stays within 1.5%.
+    scene_scale = np.median(point_ratios)
+    for name, index in zip(names, indices):
+        view = views[name]
+        u, v = np.round(view.pixels).astype(int).T
+        rank = np.mean(sequence.depths[index][v, u] < np.median(view.depths) / scene_scale)
+        assert abs(rank - 0.5) < 0.05, f"{name}: mu sits at rank {rank:.3f} of the true depths"
 
 
 def test_manifest_records_are_consistent_with_views(sfm_run):

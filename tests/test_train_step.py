@@ -7,7 +7,7 @@ import tensorflow as tf
 
 from rmd_tf import geometry
 from rmd_tf.model import build_relative_depthnet
-from rmd_tf.train.step import TrainStep
+from rmd_tf.train.step import TrainStep, compute_loss
 
 B, H, W = 2, 64, 128
 
@@ -108,3 +108,28 @@ def test_missing_batch_keys_are_named(compiled_step, rng):
     del batch["K2"], batch["median_depth1"]
     with pytest.raises(KeyError, match="K2.*median_depth1"):
         compiled_step(batch)
+
+
+def test_the_two_stage_gradient_with_the_xla_loss_is_the_plain_gradient(compiled_step, rng):
+    """The step's network gradient, through the XLA-compiled loss's output gradients, equals
+    one tape over the network and the uncompiled loss."""
+    assert compiled_step._loss_and_output_gradients._jit_compile
+    batch = make_batch(rng)
+    model = compiled_step.model
+    _, staged, _, _ = compiled_step._gradients(batch)
+
+    @tf.function(autograph=False)
+    def plain():
+        with tf.GradientTape() as tape:
+            loss = tf.reduce_mean(compute_loss(model, batch, compiled_step.config, training=True).total)
+        return tape.gradient(loss, model.trainable_variables)
+
+    expected = [g.numpy() for g in plain()]
+    # The convolution biases in front of batch norm get a zero gradient up to round-off, so
+    # every difference is measured against the largest gradient entry, and each kernel's
+    # difference against that kernel's gradient norm (measured: 2e-6 and 2e-4).
+    top = max(np.abs(g).max() for g in expected)
+    for variable, a, b in zip(model.trainable_variables, staged, expected):
+        assert np.abs(a.numpy() - b).max() < 1e-4 * top, variable.path
+        if variable.path.endswith("kernel"):
+            assert np.linalg.norm(a.numpy() - b) < 1e-2 * np.linalg.norm(b), variable.path

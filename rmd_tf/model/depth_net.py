@@ -6,6 +6,7 @@ import keras
 
 from rmd_tf.errors import InputError
 from rmd_tf.model.encoder import ImageNetNormalization, build_encoder
+from rmd_tf.model.fused_batch_norm import FusedBatchNormalization
 
 # (name, output channels) of the decoder stages, coarse to fine, per the supplementary table.
 DECODER_STAGES = ((5, 256), (4, 128), (3, 64), (2, 32), (1, 16))
@@ -23,9 +24,10 @@ def check_input_size(height: int, width: int) -> None:
             )
 
 
-def _conv_bn_relu(x, channels: int, name: str):
+def _conv_bn_relu(x, channels: int, name: str, fused: bool):
     x = keras.layers.Conv2D(channels, 3, padding="same", use_bias=False, name=f"{name}_conv")(x)
-    x = keras.layers.BatchNormalization(name=f"{name}_bn")(x)
+    normalization = FusedBatchNormalization if fused else keras.layers.BatchNormalization
+    x = normalization(name=f"{name}_bn")(x)
     return keras.layers.ReLU(name=name)(x)
 
 
@@ -45,12 +47,16 @@ def build_relative_depthnet(
     input_shape: tuple[int | None, int | None] = (None, None),
     encoder_weights: str | None = None,
     name: str = "relative_depthnet",
+    fused_batch_norm: bool = True,
 ) -> keras.Model:
     """Builds Relative DepthNet.
 
     Args:
         input_shape: (height, width), each a multiple of 32 or None for any size.
         encoder_weights: None, 'imagenet' or a local ResNet50 weights file.
+        fused_batch_norm: batch norm in TensorFlow's fused kernel
+            (`rmd_tf.model.fused_batch_norm`); False: Keras' own layer. The two compute
+            the same and their checkpoints are interchangeable.
 
     Returns:
         A Keras model from RGB images in [0, 1], [B, H, W, 3], to the relative
@@ -60,13 +66,13 @@ def build_relative_depthnet(
     height, width = input_shape
     check_input_size(height, width)
     images = keras.Input(shape=(height, width, 3), name="image")
-    econv = build_encoder(encoder_weights)(ImageNetNormalization(name="imagenet_norm")(images))
+    econv = build_encoder(encoder_weights, fused_batch_norm)(ImageNetNormalization(name="imagenet_norm")(images))
     skips = {level: econv[level - 2] for level in range(2, 6)}  # iconv{L} takes econv{L-1}
 
     x = econv[4]  # econv5, 1/32
     depths = {}
     for level, channels in DECODER_STAGES:
-        upconv = _conv_bn_relu(_upsample(x, f"up_to_upconv{level}"), channels, f"upconv{level}")
+        upconv = _conv_bn_relu(_upsample(x, f"up_to_upconv{level}"), channels, f"upconv{level}", fused_batch_norm)
         # The table's "Upsample(upconv4) + econv3" cannot match sizes: upconv4 is already at
         # econv3's resolution, so iconv4 concatenates upconv4 and econv3 directly.
         inputs = [upconv]
@@ -75,7 +81,7 @@ def build_relative_depthnet(
         if level + 1 in depths:
             inputs.append(_upsample(depths[level + 1], f"up_depth{level + 1}"))
         merged = keras.layers.Concatenate(name=f"concat{level}")(inputs) if len(inputs) > 1 else upconv
-        x = _conv_bn_relu(merged, channels, f"iconv{level}")
+        x = _conv_bn_relu(merged, channels, f"iconv{level}", fused_batch_norm)
         if level <= 4:
             depths[level] = _depth_head(x, f"depth{level}")
     outputs = [depths[level] for level in (1, 2, 3, 4)]

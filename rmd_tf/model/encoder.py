@@ -7,6 +7,7 @@ import os
 import keras
 
 from rmd_tf.errors import InputError
+from rmd_tf.model.fused_batch_norm import with_fused_batch_norm
 
 # Keras ResNet50 layers whose outputs are the skips econv1..econv5 (1/2 .. 1/32).
 SKIP_LAYERS = (
@@ -47,12 +48,13 @@ def resolve_weights(weights: str | None) -> str | None:
     return path
 
 
-def build_encoder(weights: str | None = None) -> keras.Model:
+def build_encoder(weights: str | None = None, fused_batch_norm: bool = True) -> keras.Model:
     """ResNet50 (v1, include_top=False) returning [econv1, ..., econv5].
 
     Args:
         weights: None (random), 'imagenet' (Keras downloads it or finds it in
             ~/.keras/models/) or the path of a local weights file.
+        fused_batch_norm: replace Keras' batch norm layers by `FusedBatchNormalization`.
 
     Returns:
         A Keras model from normalised images [B, H, W, 3] to five feature maps
@@ -62,4 +64,5 @@ def build_encoder(weights: str | None = None) -> keras.Model:
         include_top=False, weights=resolve_weights(weights), input_shape=(None, None, 3)
     )
     skips = [backbone.get_layer(name).output for name in SKIP_LAYERS]
-    return keras.Model(backbone.input, skips, name="resnet50_encoder")
+    encoder = keras.Model(backbone.input, skips, name="resnet50_encoder")
+    return with_fused_batch_norm(encoder) if fused_batch_norm else encoder

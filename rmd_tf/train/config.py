@@ -50,6 +50,7 @@ class TrainConfig:
     encoder_weights: str = "imagenet"
     precision: str = "auto"
     jit_compile: bool = False
+    loss_jit_compile: bool = True
     strategy: str = "default"
     devices: list = dataclasses.field(default_factory=list)
     logical_cpu_devices: int = 0
@@ -114,7 +115,10 @@ HELP = {
     "views_per_scene_datasets": "Manifest data-set names that --views_per_scene applies to.",
     "encoder_weights": "ResNet50 weights: imagenet (needs ~/.keras/models/ or network), none, or a file path.",
     "precision": "float32 | mixed_bfloat16 | mixed_float16 | auto (fp16 on GPUs, bf16 on CPUs with AMX/AVX512-BF16).",
-    "jit_compile": "Compile the forward/backward pass with XLA.",
+    "jit_compile": "Compile the whole forward/backward pass with XLA (slower on CPUs: XLA's convolutions "
+                   "are slower than oneDNN's).",
+    "loss_jit_compile": "Compile only the loss and its gradient with XLA, the network on the regular "
+                        "kernels (faster on CPUs; no effect with --jit_compile).",
     "strategy": "tf.distribute strategy: default | mirrored | multi_worker | tpu.",
     "devices": "Devices for --strategy=mirrored (default: all GPUs, else the CPU).",
     "logical_cpu_devices": "Split the CPU into this many logical devices (to try distribution on one machine).",

@@ -89,6 +89,11 @@ class TrainStep:
             convention), so the summed gradient is that of the global mean.
             None: the mean over the local batch (single replica only).
         jit_compile: compile the forward and backward pass with XLA.
+        loss_jit_compile: compile the loss and its gradient with respect to the network's
+            outputs with XLA, and leave the network to the regular kernels (oneDNN on CPUs,
+            cuDNN on GPUs). XLA fuses the loss's hundreds of element-wise ops, slices and
+            box filters at full resolution into a few loops; measured on a 2-core CPU at
+            256x512 it halves the loss's time. No effect when `jit_compile` is on.
         strategy: the distribution strategy (default: the current one).
     """
 
@@ -99,6 +104,7 @@ class TrainStep:
         config: LossConfig = LossConfig(),
         global_batch_size: int | None = None,
         jit_compile: bool = False,
+        loss_jit_compile: bool = True,
         strategy: tf.distribute.Strategy | None = None,
     ):
         self.model = model
@@ -113,6 +119,10 @@ class TrainStep:
         # No autograph: the step has no tensor-dependent Python control flow, and
         # converting Keras' code on every trace costs more than the trace itself.
         self._gradients = tf.function(self._replica_gradients, jit_compile=jit_compile, autograph=False)
+        self._loss_and_output_gradients = tf.function(
+            self._replica_loss_and_output_gradients, jit_compile=loss_jit_compile and not jit_compile,
+            autograph=False,
+        )
         self._step = tf.function(self._train_step, autograph=False)
 
     def __call__(self, batch) -> dict:
@@ -126,13 +136,34 @@ class TrainStep:
             return tf.reduce_mean(per_sample)
         return tf.nn.compute_average_loss(per_sample, global_batch_size=self.global_batch_size)
 
-    def _replica_gradients(self, batch: dict):
+    def _replica_loss_and_output_gradients(self, batch: dict, outputs: list):
+        """The reduced loss, its terms, and its gradient with respect to the network's outputs."""
         with tf.GradientTape() as tape:
-            result = compute_loss(self.model, batch, self.config, training=True)
+            tape.watch(outputs)
+            size = tf.shape(batch["image1"])[0]
+            result = total_loss(
+                batch["image1"], batch["image2"],
+                [o[:size] for o in outputs], [o[size:] for o in outputs],
+                batch["K1"], batch["K2"], batch["T_2_from_1"],
+                batch["median_depth1"], batch["median_depth2"], self.config,
+            )
             loss = self._reduce(result.total)
-            scaled = self.optimizer.scale_loss(loss)
-        gradients = tape.gradient(scaled, self.model.trainable_variables)
         logs = {name: self._reduce(value) for name, value in result.terms.items()}
+        return loss, logs, tape.gradient(loss, outputs)
+
+    def _replica_gradients(self, batch: dict):
+        # Two stages, so that the loss can be compiled apart from the network: the network's
+        # forward pass, the loss and its gradient with respect to the outputs, then the
+        # network's backward pass from those output gradients (the chain rule, split in two).
+        first = batch.get("network_image1", batch["image1"])
+        second = batch.get("network_image2", batch["image2"])
+        with tf.GradientTape() as tape:
+            outputs = self.model(tf.concat([first, second], 0), training=True)
+        loss, logs, output_gradients = self._loss_and_output_gradients(batch, list(outputs))
+        # Loss scaling (mixed_float16) scales the loss, so the gradients, by the same factor.
+        scale = self.optimizer.scale_loss(tf.constant(1.0))
+        output_gradients = [g * tf.cast(scale, g.dtype) for g in output_gradients]
+        gradients = tape.gradient(outputs, self.model.trainable_variables, output_gradients=output_gradients)
         return loss, gradients, logs, tf.cast(batch_is_valid(batch), tf.float32)
 
     def _train_step(self, batch) -> dict:

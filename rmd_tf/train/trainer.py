@@ -88,6 +88,7 @@ class Trainer:
             config.loss_config(),
             global_batch_size=config.batch_size,
             jit_compile=config.jit_compile,
+            loss_jit_compile=config.loss_jit_compile,
             strategy=self.strategy,
         )
         checkpoint = tf.train.Checkpoint(
