@@ -76,6 +76,7 @@ def test_median_depth_and_sparse_samples_scale_exactly(exported, rng):
         loaded.signatures["with_sparse_depth"](images=images, sparse_depth=tf.zeros((2, 40, 60)))
 
 
+@pytest.mark.slow  # the README's Tests section lists the slow tests
 def test_loading_needs_only_tensorflow(exported):
     path = exported[0]
     code = (
@@ -90,6 +91,7 @@ def test_loading_needs_only_tensorflow(exported):
     assert "(1, 33, 47, 1)" in result.stdout
 
 
+@pytest.mark.slow  # minutes on 2 cores; the README's Tests section lists the slow tests
 def test_export_cli_and_its_errors(run_dir, tmp_path):
     folder, _ = run_dir
     result = cli("rmd_tf.export.main", f"--model_dir={folder}", f"--output_dir={tmp_path / 'export'}")
@@ -119,6 +121,7 @@ def test_predict_on_a_folder_with_a_corrupt_file(exported, tmp_path, rng):
     assert cv2.imread(str(out / "a.png")).shape == (48, 160, 3)  # input | depth
 
 
+@pytest.mark.slow  # the README's Tests section lists the slow tests
 def test_predict_on_a_video_writes_one_output_per_frame(run_dir, tmp_path, rng):
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))

@@ -32,6 +32,10 @@ def tiny_config(manifest, model_dir, **changes) -> TrainConfig:
         checkpoint_every_steps=2,
         log_every_seconds=0.0,
         bn_recalibration_batches=2,
+        # These tests check the trainer's logic, not the loss's compilation: XLA compiling the
+        # loss costs 10-20 s per trainer on 2 cores and gains nothing at this size. The compiled
+        # loss (rmd-train's default) is tested in test_train_step.py and by the demo test.
+        loss_jit_compile=False,
     )
     settings.update(changes)
     return TrainConfig(**settings)
