@@ -46,7 +46,7 @@ setup(
             "rmd-predict=rmd_tf.predict:run",
             "rmd-evaluate=rmd_tf.evaluation.main:run",
             "rmd-bench=rmd_tf.bench.main:run",
-            "rmd-validate-manifest=rmd_tf.data.manifest:run",
+            "rmd-validate-manifest=rmd_tf.data.validate_manifest:run",
             "rmd-sfm=preprocess.sfm:run",
             "rmd-kitti=preprocess.kitti:run",
             "rmd-mannequin=preprocess.mannequin:run",

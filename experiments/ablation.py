@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 from absl import app, flags
 
+from rmd_tf import config_flags
 from rmd_tf.data.manifest import Manifest, read_manifest, write_manifest
-from rmd_tf.demo.main import TrainingOptions, test_benchmarks, train_model
+from rmd_tf.demo.main import DEMO_TRAINING, test_benchmarks, train_model
 from rmd_tf.demo.workspace import (
     KINDS,
     DataSize,
@@ -38,20 +39,18 @@ from rmd_tf.fileio import write_text_atomic
 FLAGS = flags.FLAGS
 TRAINING_SETS = {"indoor": ("indoor",), "outdoor": ("outdoor",), "indoor+outdoor": ("indoor", "outdoor")}
 METRICS_SHOWN = (("abs_rel", "Abs Rel"), ("rmse", "RMS"))
+# rmd-train's flags the ablation has as well, with the demo's defaults.
+TRAINING_FLAGS = ("height", "width", "batch_size", "learning_rate", "seed")
 
 
 def define_flags() -> None:
     flags.DEFINE_string("workspace", "ablation", "Workspace (data, manifests, runs, the table).")
     flags.DEFINE_integer("steps", 600, "Training steps of every run.")
-    flags.DEFINE_integer("height", 96, "Training height.")
-    flags.DEFINE_integer("width", 128, "Training width.")
-    flags.DEFINE_integer("batch_size", 4, "Pairs per step.")
-    flags.DEFINE_float("learning_rate", 1e-3, "Initial learning rate.")
+    config_flags.define_flags(DEMO_TRAINING, only=TRAINING_FLAGS)
     flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per range.")
     flags.DEFINE_integer("sequences", 3, "Sequences per range.")
     flags.DEFINE_integer("test_scenes", 12, "Held-out test scenes per range.")
     flags.DEFINE_list("training_sets", list(TRAINING_SETS), "Training sets to run.")
-    flags.DEFINE_integer("seed", 0, "Seed of data, initialisation and order.")
 
 
 def range_manifests(manifests: dict[str, Path], kinds: tuple[str, ...]) -> list[Path]:
@@ -79,7 +78,7 @@ def evaluate_run(run_dir: Path, benchmarks: dict) -> dict:
     from rmd_tf.train.restore import load_trained_model
 
     model, config = load_trained_model(run_dir)
-    module = DepthExport(model, config.height, config.width)
+    module = DepthExport(model, config.data.pipeline.height, config.data.pipeline.width)
     scores = {}
     for kind in KINDS:
         result = evaluate_benchmark(benchmarks[f"synthetic_{kind}"], serving_predictor(module), batch_size=8)
@@ -125,8 +124,8 @@ def main(argv) -> None:
     write_stereo_rigs(root, size, FLAGS.seed)
     manifests = preprocess(root, write_videos(root, size, FLAGS.seed))
     benchmarks = test_benchmarks(root, size, FLAGS.seed)
-    options = TrainingOptions(FLAGS.height, FLAGS.width, FLAGS.batch_size, FLAGS.steps, 0.0,
-                              FLAGS.learning_rate, "none", "auto", FLAGS.seed)
+    training = config_flags.override(config_flags.from_flags(DEMO_TRAINING, FLAGS, only=TRAINING_FLAGS),
+                                     max_steps=FLAGS.steps, max_minutes=0.0)
     results_path = root / "ablation.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     for name in sets:
@@ -135,7 +134,8 @@ def main(argv) -> None:
             key = f"{name}|{st}"
             run_dir = root / "runs" / f"{name.replace('+', '_')}_{'st' if st else 'nost'}"
             print(f"[ablation] {key}: training {FLAGS.steps} steps in {run_dir}", flush=True)
-            if train_model(run_dir, training_manifests, options, scale_transform=st).get("stopped"):
+            config = config_flags.override(training, scale_transform=st)
+            if train_model(run_dir, training_manifests, config).get("stopped"):
                 raise SystemExit(f"[ablation] {key}: training was stopped (SIGTERM); rerun the command to continue")
             results[key] = evaluate_run(run_dir, benchmarks)
             write_text_atomic(results_path, json.dumps(results, indent=1))

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from rmd_tf.data.synthetic_dataset import write_stereo_dataset
+from rmd_tf.synthetic import write_stereo_dataset
 
 flags.DEFINE_string("output_dir", "workspace/manifests", "Where the two data sets are written.")
 flags.DEFINE_integer("pairs", 16, "Stereo pairs per data set.")

@@ -27,11 +27,11 @@ import tensorflow as tf
 from absl import app, flags
 
 from rmd_tf.bench.measure import random_batch
-from rmd_tf.losses import LossConfig, total_loss
+from rmd_tf.losses import LossConfig
 from rmd_tf.model import build_relative_depthnet
 from rmd_tf.train.components import build_optimizer
-from rmd_tf.train.config import TrainConfig
-from rmd_tf.train.step import TrainStep
+from rmd_tf.train.config import OptimizerConfig
+from rmd_tf.train.step import TrainStep, loss_from_outputs
 
 flags.DEFINE_enum("precision", "mixed_bfloat16", ["float32", "mixed_bfloat16", "mixed_float16"],
                   "Keras dtype policy of the network.")
@@ -126,11 +126,7 @@ def main(argv):
 
     def loss_and_gradient():
         with tf.GradientTape() as tape:
-            first = [r[:pairs] for r in relative]
-            second = [r[pairs:] for r in relative]
-            out = total_loss(batch["image1"], batch["image2"], first, second, batch["K1"], batch["K2"],
-                             batch["T_2_from_1"], batch["median_depth1"], batch["median_depth2"], config)
-            loss = tf.reduce_mean(out.total)
+            loss = tf.reduce_mean(loss_from_outputs(batch, relative, config).total)
         gradients = tape.gradient(loss, relative)
         return loss + tf.add_n([tf.reduce_sum(g) for g in gradients]) * 0.0
 
@@ -144,10 +140,8 @@ def main(argv):
         step_model = model
         if fused_batch_norm != FLAGS.fused_batch_norm:
             step_model = build_relative_depthnet((height, width), fused_batch_norm=fused_batch_norm)
-        train_config = TrainConfig(height=height, width=width, batch_size=pairs, precision=FLAGS.precision,
-                                   jit_compile=FLAGS.jit_compile)
-        optimizer = build_optimizer(train_config, 100, FLAGS.precision, tf.distribute.get_strategy())
-        step = TrainStep(step_model, optimizer, train_config.loss_config(), global_batch_size=pairs,
+        optimizer = build_optimizer(OptimizerConfig(), 100, FLAGS.precision, tf.distribute.get_strategy())
+        step = TrainStep(step_model, optimizer, config, global_batch_size=pairs,
                          jit_compile=FLAGS.jit_compile, loss_jit_compile=loss_jit_compile)
         return lambda: step(batch)["loss"].numpy()
 

@@ -1,4 +1,5 @@
-"""Frames of a scene: image folders and videos, copied into the workspace at a working size."""
+"""Frames of a scene (image folders and videos, read by `rmd_tf.devkits.frames`) copied into the
+workspace at a working size."""
 
 from __future__ import annotations
 
@@ -8,19 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rmd_tf.devkits.frames import image_files, is_video, read_bgr, video_frames
 from rmd_tf.errors import FormatError
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
-
-
-def is_video(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES
-
-
-def image_files(folder: Path) -> list[Path]:
-    """The images directly inside `folder`, sorted by name."""
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
 def find_scenes(input_dir: Path) -> dict[str, Path]:
@@ -56,35 +46,6 @@ def _resize(image: np.ndarray, scale: float) -> np.ndarray:
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
-def _read_image(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FormatError(f"{path}: not a readable image")
-    return image
-
-
-def video_frames(path: Path, fps: float):
-    """Yields (index, BGR frame) of `path` sampled at about `fps` frames per second."""
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        raise FormatError(f"{path}: cannot open the video")
-    native = capture.get(cv2.CAP_PROP_FPS) or fps
-    step = max(1, round(native / fps)) if fps > 0 else 1
-    index = 0
-    try:
-        while True:
-            ok, frame = capture.read()
-            if not ok:
-                break
-            if index % step == 0:
-                yield index, frame
-            index += 1
-    finally:
-        capture.release()
-    if index == 0:
-        raise FormatError(f"{path}: the video has no readable frames")
-
-
 def copy_frames(source: Path, destination: Path, max_size: int, fps: float) -> tuple[list[str], float]:
     """Writes the scene's frames into `destination`, scaled to the working size.
 
@@ -104,7 +65,7 @@ def copy_frames(source: Path, destination: Path, max_size: int, fps: float) -> t
     names, scale = [], None
     for name, frame in frames:
         if isinstance(frame, Path):
-            path, frame = frame, _read_image(frame)
+            path, frame = frame, read_bgr(frame)
         else:
             path = None
         if scale is None:

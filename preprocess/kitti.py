@@ -6,7 +6,9 @@
 --kitti_root holds the raw data as distributed: <date>/calib_cam_to_cam.txt and
 <date>/<date>_drive_NNNN_sync/image_02|image_03/data/NNNNNNNNNN.png. The split
 file has one frame per line, `<date>/<drive> <frame index> <l|r>` (the Eigen
-split files in Monodepth2's format); without it every frame of every drive is used.
+split files in Monodepth2's format, or the Eigen path form: `rmd_tf.devkits.kitti`);
+a frame listed for either side, or twice, is used once. Without it every frame of
+every drive is used.
 Each drive is a scene. The calibration gives the rectified K of cameras 02/03
 and their pose; SIFT features matched along rectified rows are triangulated, and
 μ of each image is the median depth of those points in its camera.
@@ -17,20 +19,27 @@ The images stay where they are: <output_dir>/kitti_raw is a symbolic link to
 
 from __future__ import annotations
 
-from collections import defaultdict
 from pathlib import Path
 
 from absl import flags, logging
 
 from preprocess import shared_flags
-from preprocess.calibration import read_kitti_stereo
 from preprocess.median_depth import median_depth
 from preprocess.runner import SceneResult, link_root, run_scenes
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.data.manifest import PairRecord
+from rmd_tf.devkits.kitti import (
+    LEFT_CAMERA,
+    RIGHT_CAMERA,
+    frame_path,
+    frames_by_drive,
+    image_folder,
+    read_split,
+    stereo_frames,
+)
+from rmd_tf.devkits.kitti_calibration import CAM_TO_CAM, read_kitti_stereo
 from rmd_tf.errors import FormatError
-from rmd_tf.fileio import read_text_lines
 from rmd_tf.image_io import read_rgb
 
 FLAGS = flags.FLAGS
@@ -50,43 +59,14 @@ def define_flags() -> None:
     flags.mark_flags_as_required(["kitti_root", "output_dir"])
 
 
-def read_split(path: Path) -> dict[str, list[int]]:
-    """Drive folder ('<date>/<drive>') -> sorted frame indices of a split file."""
-    frames = defaultdict(set)
-    for number, line in enumerate(read_text_lines(path), 1):
-        parts = line.split()
-        if not parts:
-            continue
-        if len(parts) not in (2, 3) or not parts[1].isdigit():
-            raise FormatError(f"{path}:{number}: expected '<date>/<drive> <frame index> [l|r]', got {line!r}")
-        frames[parts[0]].add(int(parts[1]))
-    if not frames:
-        raise FormatError(f"{path}: the split file lists no frames")
-    return {drive: sorted(indices) for drive, indices in frames.items()}
-
-
-def all_frames(root: Path, image_ext: str) -> dict[str, list[int]]:
-    """Every frame that has both a left and a right image, per drive folder."""
-    drives = {}
-    for left_dir in sorted(root.glob("*/*_sync/image_02/data")):
-        drive = left_dir.parent.parent
-        indices = sorted(
-            int(p.stem) for p in left_dir.glob(f"*{image_ext}")
-            if (drive / "image_03" / "data" / p.name).is_file()
-        )
-        if indices:
-            drives[f"{drive.parent.name}/{drive.name}"] = indices
-    return drives
-
-
 def process_drive(drive: str, root: Path, indices: list[int]) -> SceneResult:
     """μ for the left and right image of every listed frame of one drive."""
     date = drive.split("/")[0]
-    calibration = read_kitti_stereo(root / date / "calib_cam_to_cam.txt")
+    calibration = read_kitti_stereo(root / date / CAM_TO_CAM)
     result = SceneResult(drive.replace("/", "__"), num_images=2 * len(indices))
     for count, index in enumerate(indices, 1):
-        name = f"{index:010d}{FLAGS.image_ext}"
-        relative = [f"{drive}/image_0{camera}/data/{name}" for camera in (2, 3)]
+        relative = [frame_path(drive, image_folder(camera), index, FLAGS.image_ext)
+                    for camera in (LEFT_CAMERA, RIGHT_CAMERA)]
         try:
             left, right = (read_rgb(root / path) for path in relative)
         except FormatError as error:
@@ -140,7 +120,10 @@ def main(argv) -> int:
     root = Path(FLAGS.kitti_root)
     if not root.is_dir():
         raise FormatError(f"{root}: KITTI root does not exist")
-    frames = read_split(Path(FLAGS.split_file)) if FLAGS.split_file else all_frames(root, FLAGS.image_ext)
+    if FLAGS.split_file:
+        frames = frames_by_drive(read_split(Path(FLAGS.split_file), allow_repeats=True))
+    else:
+        frames = stereo_frames(root, FLAGS.image_ext)
     if not frames:
         raise FormatError(f"{root}: no drive with image_02 and image_03 frames")
     output_dir = Path(FLAGS.output_dir)

@@ -20,16 +20,16 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import cv2
 import numpy as np
 from absl import flags, logging
 
-from preprocess import colmap, frames, shared_flags
-from preprocess.calibration import mannequin_pixel_intrinsics, read_mannequin_clip
+from preprocess import colmap, shared_flags
 from preprocess.pairs import scene_result
 from preprocess.runner import SceneResult, link_root, run_scenes
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
+from rmd_tf.devkits.frames import image_files, read_bgr
+from rmd_tf.devkits.mannequin import mannequin_pixel_intrinsics, read_mannequin_clip
 from rmd_tf.errors import FormatError
 from rmd_tf.geometry import relative_pose
 from rmd_tf.image_io import read_rgb
@@ -68,7 +68,7 @@ def define_flags() -> None:
 def clip_frames(clip_path: Path, frame_dir: Path) -> list[Frame]:
     """The clip's frames with pixel intrinsics (at the extracted size) and poses."""
     clip = read_mannequin_clip(clip_path)
-    files = frames.image_files(frame_dir) if frame_dir.is_dir() else []
+    files = image_files(frame_dir) if frame_dir.is_dir() else []
     if FLAGS.frame_naming == "order":
         if len(files) != len(clip.timestamps_us):
             raise FormatError(f"{frame_dir}: {len(files)} frames for {len(clip.timestamps_us)} txt lines")
@@ -79,10 +79,7 @@ def clip_frames(clip_path: Path, frame_dir: Path) -> list[Frame]:
         if missing:
             raise FormatError(f"{frame_dir}: no frame for {len(missing)} timestamp(s), e.g. {missing[0]}")
         chosen = [by_stem[str(t)] for t in clip.timestamps_us]
-    image = cv2.imread(str(chosen[0]))
-    if image is None:
-        raise FormatError(f"{chosen[0]}: not a readable image")
-    height, width = image.shape[:2]
+    height, width = read_bgr(chosen[0]).shape[:2]
     Ks = mannequin_pixel_intrinsics(clip.intrinsics_normalised, width, height)
     return [
         Frame(path.name, K, pose, width, height)

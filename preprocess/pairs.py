@@ -25,19 +25,22 @@ import numpy as np
 
 from preprocess.median_depth import median_depth
 from preprocess.runner import SceneResult
+from rmd_tf.config_flags import setting
 from rmd_tf.data.manifest import PairRecord
 from rmd_tf.geometry import relative_pose
 
 
 @dataclasses.dataclass(frozen=True)
 class PairCriteria:
-    """Thresholds of the pair criterion (see the module docstring)."""
+    """Thresholds of the pair criterion (see the module docstring); each is a flag of the apps."""
 
-    min_baseline_ratio: float = 0.02
-    max_baseline_ratio: float = 0.3
-    target_baseline_ratio: float = 0.08
-    max_rotation_deg: float = 20.0
-    min_covisibility: float = 0.3
+    min_baseline_ratio: float = setting(0.02, "Smallest camera distance / median depth of a training pair.")
+    max_baseline_ratio: float = setting(0.3, "Largest camera distance / median depth of a training pair.")
+    target_baseline_ratio: float = setting(
+        0.08, "Each view is paired with the valid view whose baseline ratio is closest to this."
+    )
+    max_rotation_deg: float = setting(20.0, "Largest relative rotation of a training pair, degrees.")
+    min_covisibility: float = setting(0.3, "Smallest fraction of shared sparse points of a training pair.")
 
 
 @dataclasses.dataclass(frozen=True)

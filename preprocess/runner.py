@@ -60,29 +60,55 @@ class SceneResult:
     pairs: list = dataclasses.field(default_factory=list)
 
     def to_json(self) -> dict:
-        data = dataclasses.asdict(self)
-        data["pairs"] = [_record_to_json(record) for record in self.pairs]
+        """The result as the JSON object of result.json; `pairs` as in a manifest.
+
+        Raises:
+            InputError: when a record's matrix has the wrong shape.
+        """
+        data = dataclasses.asdict(dataclasses.replace(self, pairs=[]))
+        where = f"scene {self.scene!r}: pairs"
+        data["pairs"] = [record.to_json(f"{where}[{i}]") for i, record in enumerate(self.pairs)]
         return data
 
     @classmethod
-    def from_json(cls, data: dict) -> SceneResult:
+    def from_json(cls, data: dict, where: str = RESULT_FILE) -> SceneResult:
+        """Reads a result written by `to_json`; each record goes through the manifest's parser.
+
+        Args:
+            data: the decoded JSON object.
+            where: how errors name the file.
+
+        Raises:
+            FormatError: naming `where`, the record and the field, for a bad record.
+            TypeError, ValueError: when `data` is not a result object.
+        """
         data = dict(data)
-        data["pairs"] = [PairRecord(**record) for record in data.get("pairs", [])]
+        pairs = data.get("pairs", [])
+        if not isinstance(pairs, list):
+            raise FormatError(f"{where}: field 'pairs' must be an array")
+        data["pairs"] = [_record_from_json(item, f"{where}: pairs[{i}]") for i, item in enumerate(pairs)]
         return cls(**data)
 
 
-def _record_to_json(record: PairRecord) -> dict:
-    data = dataclasses.asdict(record)
-    for key in ("K1", "K2", "T_2_from_1"):
-        data[key] = record.__dict__[key].tolist()
-    return data
+# The optional fields of a record; results written before PairRecord.to_json hold null for them.
+_OPTIONAL_RECORD_FIELDS = {field.name for field in dataclasses.fields(PairRecord) if field.default is None}
+
+
+def _record_from_json(item: object, where: str) -> PairRecord:
+    if isinstance(item, dict):
+        item = {k: v for k, v in item.items() if v is not None or k not in _OPTIONAL_RECORD_FIELDS}
+    return PairRecord.from_json(item, where)
 
 
 def _load_finished(path: Path) -> SceneResult | None:
+    """The scene's earlier result when it is done; None (the scene is redone) otherwise."""
     try:
-        result = SceneResult.from_json(json.loads(path.read_text(encoding="utf-8")))
-    except (OSError, ValueError, TypeError):
-        return None  # missing or unreadable: the scene is redone
+        result = SceneResult.from_json(json.loads(path.read_text(encoding="utf-8")), str(path))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, TypeError) as error:
+        logging.warning("%s does not read, the scene is redone: %s", path, error)
+        return None
     return result if result.status == "done" else None
 
 

@@ -22,6 +22,7 @@ from preprocess import colmap, frames, shared_flags
 from preprocess.pairs import PairCriteria, scene_result
 from preprocess.runner import SceneResult, run_scenes
 from rmd_tf.cli import run_app
+from rmd_tf.devkits.frames import is_video
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_text_atomic
 from rmd_tf.geometry import scale_intrinsics
@@ -109,7 +110,7 @@ def process_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
     else:
         K = parse_intrinsics(FLAGS.intrinsics)
         sequential = FLAGS.matcher == "sequential" or (
-            FLAGS.matcher == "auto" and (frames.is_video(source) or len(names) > 50)
+            FLAGS.matcher == "auto" and (is_video(source) or len(names) > 50)
         )
         reconstruction = colmap.reconstruct(
             images_dir,

@@ -1,16 +1,33 @@
 """Flags shared by several preprocessing apps, defined once here.
 
-Each app calls the `define_*` functions for the groups it uses, before `app.run`.
+Each app calls the `define_*` functions for the groups it uses, before `app.run`. A group may
+be defined by several of them in one process: a flag that exists already is left alone.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from absl import flags
 
 from preprocess.median_depth import MAX_REPROJECTION_ERROR_PX, MIN_POINTS
 from preprocess.pairs import PairCriteria
+from rmd_tf import config_flags
+from rmd_tf.config_flags import setting
 
 FLAGS = flags.FLAGS
+
+
+@dataclasses.dataclass(frozen=True)
+class MedianDepthSettings:
+    """The thresholds of μ (`preprocess.median_depth.median_depth`), as flags."""
+
+    min_points: int = setting(
+        MIN_POINTS, "An image with fewer good sparse points gets no median depth and is dropped."
+    )
+    max_reprojection_error: float = setting(
+        MAX_REPROJECTION_ERROR_PX, "Sparse points with a larger reprojection error (pixels) are outliers for μ."
+    )
 
 
 def _define_once(define, name: str, *args, **kwargs) -> None:
@@ -27,32 +44,15 @@ def define_output_flags(default_dataset: str) -> None:
 
 
 def define_median_depth_flags() -> None:
-    _define_once(flags.DEFINE_integer, "min_points", MIN_POINTS,
-                 "An image with fewer good sparse points gets no median depth and is dropped.")
-    _define_once(flags.DEFINE_float, "max_reprojection_error", MAX_REPROJECTION_ERROR_PX,
-                 "Sparse points with a larger reprojection error (pixels) are outliers for μ.")
+    """--min_points and --max_reprojection_error (read as FLAGS.min_points, ...)."""
+    config_flags.define_flags(MedianDepthSettings, FLAGS, skip_defined=True)
 
 
 def define_pair_flags() -> None:
-    defaults = PairCriteria()
-    _define_once(flags.DEFINE_float, "min_baseline_ratio", defaults.min_baseline_ratio,
-                 "Smallest camera distance / median depth of a training pair.")
-    _define_once(flags.DEFINE_float, "max_baseline_ratio", defaults.max_baseline_ratio,
-                 "Largest camera distance / median depth of a training pair.")
-    _define_once(flags.DEFINE_float, "target_baseline_ratio", defaults.target_baseline_ratio,
-                 "Each view is paired with the valid view whose baseline ratio is closest to this.")
-    _define_once(flags.DEFINE_float, "max_rotation_deg", defaults.max_rotation_deg,
-                 "Largest relative rotation of a training pair, degrees.")
-    _define_once(flags.DEFINE_float, "min_covisibility", defaults.min_covisibility,
-                 "Smallest fraction of shared sparse points of a training pair.")
+    """One flag per `PairCriteria` threshold, with its default."""
+    config_flags.define_flags(PairCriteria, FLAGS, skip_defined=True)
 
 
 def pair_criteria() -> PairCriteria:
     """The pair criteria given on the command line."""
-    return PairCriteria(
-        min_baseline_ratio=FLAGS.min_baseline_ratio,
-        max_baseline_ratio=FLAGS.max_baseline_ratio,
-        target_baseline_ratio=FLAGS.target_baseline_ratio,
-        max_rotation_deg=FLAGS.max_rotation_deg,
-        min_covisibility=FLAGS.min_covisibility,
-    )
+    return config_flags.from_flags(PairCriteria, FLAGS)

@@ -4,6 +4,11 @@ Per scale s and view k (target k, source the other view):
 
     L = Σ_s Σ_k λ_ph L_ph + λ_ssim L_ssim + λ_gc L_gc + (λ_s / s) L_smooth
 
+Each term is one entry of the registry `TERMS`: its name, its paper weight, the help of its
+`--<name>_weight` flag and the function that computes it from a `Reconstruction` (one view
+rebuilt from the other at one scale). `total_loss` loops over the registry, so a new term is
+one function and one entry here (the README's "Adding a loss term").
+
 Choices the paper leaves open, decided here:
 
 * Multi-scale: the relative depth of every scale is upsampled (bilinear) to
@@ -23,29 +28,52 @@ Choices the paper leaves open, decided here:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import NamedTuple
 
 import tensorflow as tf
 
-from rmd_tf.geometry import check_image, check_pose, inverse_pose, warp
+from rmd_tf.config_flags import keyed_setting, setting
+from rmd_tf.errors import InputError
+from rmd_tf.geometry import WarpResult, check_image, check_pose, inverse_pose, warp
 from rmd_tf.model.scale import scale_transform
 
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
-TERMS = ("photometric", "ssim", "smoothness", "geometric")
 
 
-@dataclasses.dataclass(frozen=True)
-class LossConfig:
-    """Loss weights; the defaults are the paper's ("Implementation Details")."""
+class View(NamedTuple):
+    """One view of a pair, as the loss sees it.
 
-    photometric_weight: float = 0.15
-    ssim_weight: float = 0.85
-    geometric_weight: float = 0.1
-    smoothness_weight: float = 0.01  # λ_s = smoothness_weight / s
-    smoothness_c: float = 5.0
-    num_scales: int = 4
-    scale_transform: bool = True  # False: the "w/o ST" ablation, D = exp(D_rel)
+    Attributes:
+        image: I [B, H, W, 3] float32 in [0, 1] (un-jittered).
+        relative_depths: D_rel per output scale: [B, H/s, W/s, 1] for s = 1, 2, 4, 8.
+        median_depth: μ [B] (unused without the scale transform).
+        K: full-resolution intrinsics [B, 3, 3].
+    """
+
+    image: tf.Tensor
+    relative_depths: list
+    median_depth: tf.Tensor | None
+    K: tf.Tensor
+
+
+class Reconstruction(NamedTuple):
+    """The target view rebuilt from the source view at one output scale: what a term reads.
+
+    Attributes:
+        target: the target view.
+        scale: s (1, 2, 4, 8); the depths were upsampled from 1/s to full resolution.
+        relative_depth: the target's D_rel at scale s [B, H/s, W/s, 1] float32.
+        warped: the source image and depth warped into the target, full resolution.
+        photometric: the L1 photometric map L_ph [B, H, W, 1] (eq. 3).
+    """
+
+    target: View
+    scale: int
+    relative_depth: tf.Tensor
+    warped: WarpResult
+    photometric: tf.Tensor
 
 
 class LossOutput(NamedTuple):
@@ -53,9 +81,8 @@ class LossOutput(NamedTuple):
 
     Attributes:
         total: weighted loss per sample [B].
-        terms: unweighted terms per sample [B], keyed "photometric", "ssim",
-            "smoothness", "geometric" (summed over scales and views) and
-            "<term>/scale<s>" (summed over views).
+        terms: unweighted terms per sample [B], keyed by the names of `TERMS`
+            (summed over scales and views) and "<term>/scale<s>" (summed over views).
         outputs: tensors for summaries: "depth1" (real depth of view 1 at full
             resolution, scale 1), "reconstruction1" and "mask1".
     """
@@ -170,33 +197,97 @@ def geometric_consistency_loss(
     return masked_mean(difference, tf.cast(usable, mask.dtype))
 
 
-# ------------------------------------------------------------------- totals
-def view_loss(
-    target_image: tf.Tensor,
-    source_image: tf.Tensor,
-    target_depth: tf.Tensor,
-    source_depth: tf.Tensor,
-    K_target: tf.Tensor,
-    K_source: tf.Tensor,
-    T_source_from_target: tf.Tensor,
-    config: LossConfig = LossConfig(),
-) -> tuple[dict, object]:
-    """Photometric, SSIM and geometric terms [B] for one direction, and the warp result.
+def photometric_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Tensor:
+    """Masked mean of L_ph per sample [B] (eq. 3)."""
+    return masked_mean(reconstruction.photometric, reconstruction.warped.mask)
 
-    Depths are real depths [B, H, W, 1] at the resolution of the images.
+
+def ssim_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Tensor:
+    """Masked mean of 1 - SSIM per sample [B] (eq. 4)."""
+    warped = reconstruction.warped
+    return ssim_loss(reconstruction.target.image, warped.image, warped.mask)
+
+
+def geometric_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Tensor:
+    """|D - D'| / (D + D') per sample [B] (eq. 7)."""
+    warped = reconstruction.warped
+    return geometric_consistency_loss(warped.projected_depth, warped.sampled_depth, warped.mask)
+
+
+def smoothness_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Tensor:
+    """Adaptive edge-aware smoothness per sample [B] (eq. 5-6), at the scale's own resolution.
+
+    D_rel at 1/s against the target image and α, both area-downsampled to 1/s.
     """
-    warped = warp(target_depth, source_image, K_target, K_source, T_source_from_target, source_depth)
-    photometric = photometric_map(target_image, warped.image, warped.mask)
-    terms = {
-        "photometric": masked_mean(photometric, warped.mask),
-        "ssim": ssim_loss(target_image, warped.image, warped.mask),
-        "geometric": geometric_consistency_loss(
-            warped.projected_depth, warped.sampled_depth, warped.mask
-        ),
-    }
-    return terms, (warped, photometric)
+    warped, scale = reconstruction.warped, reconstruction.scale
+    alpha = adaptive_weight(reconstruction.photometric, warped.mask, config.smoothness_c)
+    return smoothness_loss(
+        reconstruction.relative_depth,
+        _downsample(reconstruction.target.image, scale),
+        _downsample(alpha, scale),
+    )
 
 
+# ----------------------------------------------------------------- registry
+@dataclasses.dataclass(frozen=True)
+class LossTerm:
+    """One term of the loss.
+
+    Attributes:
+        name: the key of its value in `LossOutput.terms`, of its weight in `LossConfig.weights`
+            and of its flag `--<name>_weight`.
+        default_weight: the paper's λ.
+        help: the flag's help.
+        compute: per-sample value [B] of one direction at one scale.
+        divided_by_scale: the weight at scale s is λ / s (the paper's smoothness weight).
+    """
+
+    name: str
+    default_weight: float
+    help: str
+    compute: Callable[[Reconstruction, LossConfig], tf.Tensor]
+    divided_by_scale: bool = False
+
+    def weight_at(self, weight: float, scale: int) -> float:
+        """The weight of the term at scale s, given its full-resolution `weight`."""
+        return weight / scale if self.divided_by_scale else weight
+
+
+# The order of the sum in `total_loss` (eq. 8's order).
+TERMS = {term.name: term for term in (
+    LossTerm("photometric", 0.15, "λ_ph, weight of the masked L1 photometric loss (paper: 0.15).",
+             photometric_term),
+    LossTerm("ssim", 0.85, "λ_ssim, weight of the 1 - SSIM loss (paper: 0.85).", ssim_term),
+    LossTerm("geometric", 0.1, "λ_gc, weight of the geometric consistency loss (paper: 0.1).", geometric_term),
+    LossTerm("smoothness", 0.01, "λ_s at full resolution; scale s uses λ_s / s (paper: 0.01).",
+             smoothness_term, divided_by_scale=True),
+)}
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and options; the defaults are the paper's ("Implementation Details")."""
+
+    weights: dict = keyed_setting(
+        lambda: {name: term.default_weight for name, term in TERMS.items()},
+        "{}_weight",
+        {name: term.help for name, term in TERMS.items()},
+    )
+    smoothness_c: float = setting(5.0, "c of the adaptive smoothness weight exp(-c L_ph / σ) (paper: 5).")
+    num_scales: int = setting(4, "Output scales supervised (1, 1/2, 1/4, 1/8).")
+    scale_transform: bool = setting(
+        True, "Real depth D = μ exp(D_rel); --noscale_transform is the paper's 'w/o ST' ablation."
+    )
+
+    def __post_init__(self) -> None:
+        if set(self.weights) != set(TERMS):
+            raise InputError(f"LossConfig.weights needs one weight per term {list(TERMS)}, "
+                             f"got {sorted(self.weights)}")
+        if self.num_scales < 1:
+            raise InputError(f"num_scales must be >= 1, got {self.num_scales}")
+
+
+# ------------------------------------------------------------------- totals
 def _upsample_to(x: tf.Tensor, like: tf.Tensor) -> tf.Tensor:
     return tf.image.resize(x, tf.shape(like)[1:3], method="bilinear")
 
@@ -204,6 +295,27 @@ def _upsample_to(x: tf.Tensor, like: tf.Tensor) -> tf.Tensor:
 def _downsample(x: tf.Tensor, factor: int) -> tf.Tensor:
     """Area downsampling by an integer factor (average pooling: XLA has no ResizeArea)."""
     return x if factor == 1 else tf.nn.avg_pool2d(x, factor, factor, "VALID")
+
+
+def real_depth(view: View, scale_index: int, config: LossConfig) -> tf.Tensor:
+    """D of a view from its D_rel at one scale, upsampled to full resolution first [B, H, W, 1]."""
+    relative = _upsample_to(tf.cast(view.relative_depths[scale_index], tf.float32), view.image)
+    return scale_transform(relative, view.median_depth, config.scale_transform)
+
+
+def reconstruct(
+    target: View, source: View, depths: tuple[tf.Tensor, tf.Tensor], T_source_from_target: tf.Tensor,
+    scale_index: int,
+) -> Reconstruction:
+    """Warps the source view into the target (eq. 2) with the real depths (target, source)."""
+    warped = warp(depths[0], source.image, target.K, source.K, T_source_from_target, depths[1])
+    return Reconstruction(
+        target=target,
+        scale=2**scale_index,
+        relative_depth=tf.cast(target.relative_depths[scale_index], tf.float32),
+        warped=warped,
+        photometric=photometric_map(target.image, warped.image, warped.mask),
+    )
 
 
 def total_loss(
@@ -218,7 +330,7 @@ def total_loss(
     median_depth2=None,
     config: LossConfig = LossConfig(),
 ) -> LossOutput:
-    """The full multi-scale loss of one batch of view pairs (paper eq. 8).
+    """The full multi-scale loss of one batch of view pairs (paper eq. 8): Σ over `TERMS`.
 
     Args:
         image1, image2: the un-jittered views [B, H, W, 3] in [0, 1].
@@ -229,48 +341,36 @@ def total_loss(
         median_depth1, median_depth2: μ of each view [B] (unused without the
             scale transform).
         config: loss weights and options.
+
+    Returns:
+        The per-sample total, every term (per scale too) and tensors for summaries.
     """
-    image1 = tf.cast(check_image("image1", image1, 3), tf.float32)
-    image2 = tf.cast(check_image("image2", image2, 3), tf.float32)
-    T_2_from_1 = tf.cast(check_pose("T_2_from_1", T_2_from_1), tf.float32)
-    T_1_from_2 = inverse_pose(T_2_from_1)
     views = (
-        (image1, image2, relative_depths1, median_depth1, K1, K2, T_2_from_1),
-        (image2, image1, relative_depths2, median_depth2, K2, K1, T_1_from_2),
+        View(tf.cast(check_image("image1", image1, 3), tf.float32), relative_depths1, median_depth1, K1),
+        View(tf.cast(check_image("image2", image2, 3), tf.float32), relative_depths2, median_depth2, K2),
     )
-    batch = tf.shape(image1)[0]
+    T_2_from_1 = tf.cast(check_pose("T_2_from_1", T_2_from_1), tf.float32)
+    T_source_from_target = (T_2_from_1, inverse_pose(T_2_from_1))  # target view 1, then view 2
+    batch = tf.shape(views[0].image)[0]
     terms = {name: tf.zeros([batch]) for name in TERMS}
     total = tf.zeros([batch])
     outputs = {}
     for scale_index in range(config.num_scales):
-        factor = 2**scale_index
-        full = []
-        for image, _, rel, median, *_ in views:
-            rel_full = _upsample_to(tf.cast(rel[scale_index], tf.float32), image)
-            full.append(scale_transform(rel_full, median, config.scale_transform))
+        scale = 2**scale_index
+        depths = [real_depth(view, scale_index, config) for view in views]
         scale_terms = {name: tf.zeros([batch]) for name in TERMS}
-        for k, (target, source, rel, _, K_t, K_s, T) in enumerate(views):
-            direction, (warped, photometric) = view_loss(
-                target, source, full[k], full[1 - k], K_t, K_s, T, config
+        for k in (0, 1):
+            reconstruction = reconstruct(
+                views[k], views[1 - k], (depths[k], depths[1 - k]), T_source_from_target[k], scale_index
             )
-            rel_s = tf.cast(rel[scale_index], tf.float32)
-            alpha = adaptive_weight(photometric, warped.mask, config.smoothness_c)
-            direction["smoothness"] = smoothness_loss(
-                rel_s,
-                _downsample(target, factor),
-                _downsample(alpha, factor),
-            )
-            for name in TERMS:
-                scale_terms[name] += direction[name]
+            for name, term in TERMS.items():
+                scale_terms[name] += term.compute(reconstruction, config)
             if scale_index == 0 and k == 0:
-                outputs = {"depth1": full[0], "reconstruction1": warped.image, "mask1": warped.mask}
-        total += (
-            config.photometric_weight * scale_terms["photometric"]
-            + config.ssim_weight * scale_terms["ssim"]
-            + config.geometric_weight * scale_terms["geometric"]
-            + (config.smoothness_weight / factor) * scale_terms["smoothness"]
-        )
+                warped = reconstruction.warped
+                outputs = {"depth1": depths[0], "reconstruction1": warped.image, "mask1": warped.mask}
+        weighted = [term.weight_at(config.weights[name], scale) * scale_terms[name] for name, term in TERMS.items()]
+        total += sum(weighted[1:], start=weighted[0])
         for name in TERMS:
             terms[name] += scale_terms[name]
-            terms[f"{name}/scale{factor}"] = scale_terms[name]
+            terms[f"{name}/scale{scale}"] = scale_terms[name]
     return LossOutput(total, terms, outputs)

@@ -23,10 +23,11 @@ import numpy as np
 import tensorflow as tf
 from absl import flags, logging
 
-from preprocess.frames import IMAGE_SUFFIXES, is_video, video_frames
 from rmd_tf.cli import run_app
+from rmd_tf.devkits.frames import IMAGE_SUFFIXES, is_video, video_frames
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_bytes_atomic
+from rmd_tf.run_dir import FLAGS_FILE, RunDir
 
 FLAGS = flags.FLAGS
 
@@ -62,10 +63,10 @@ def load_predictor(path: str | Path, checkpoint: str | None = None):
     from rmd_tf.export.saved_model import DepthExport
     from rmd_tf.train.restore import load_trained_model
 
-    if not (path / "flags.json").is_file():
-        raise FormatError(f"{path}: neither a SavedModel (saved_model.pb) nor a training run (flags.json)")
+    if not RunDir(path).is_run():
+        raise FormatError(f"{path}: neither a SavedModel (saved_model.pb) nor a training run ({FLAGS_FILE})")
     model, config = load_trained_model(path, checkpoint)
-    return DepthExport(model, config.height, config.width)
+    return DepthExport(model, config.data.pipeline.height, config.data.pipeline.width)
 
 
 def check_predictor(module) -> None:

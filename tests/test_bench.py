@@ -1,4 +1,4 @@
-"""Tests for rmd_tf/bench: FLOPs against hand counts and the TF graph, flags, a tiny full run.
+"""Tests for rmd_tf/bench: FLOPs against hand counts and the TF graph, flags, jobs, the pipeline part, a tiny full run.
 
 No timing is asserted: rates only have to be finite and positive.
 """
@@ -12,8 +12,10 @@ import pytest
 import tensorflow as tf
 from absl import flags
 
+from rmd_tf.bench import jobs
 from rmd_tf.bench import main as bench
 from rmd_tf.bench.flops import layer_flops, model_forward_flops, train_step_flops
+from rmd_tf.bench.measure import pipeline_pairs_per_second
 from rmd_tf.errors import InputError
 from rmd_tf.model.encoder import build_encoder
 
@@ -124,6 +126,8 @@ def parsed(*argv) -> flags.FlagValues:
         (["--parts=peaks,everything"], "--parts"),
         (["--conv_shape=1,8,8"], "--conv_shape"),
         (["--output=no/such/folder/bench.json"], "does not exist"),
+        (["--pipeline_source_size=375by1242"], "--pipeline_source_size"),
+        (["--pipeline_source_size=0x1242"], "--pipeline_source_size"),
     ],
 )
 def test_bad_flag_values_are_named(argv, message):
@@ -131,17 +135,69 @@ def test_bad_flag_values_are_named(argv, message):
         bench.settings_from_flags(parsed(*argv))
 
 
+def test_settings_come_from_one_flag_per_field_and_are_parsed(tmp_path):
+    defaults = bench.settings_from_flags(parsed(f"--output={tmp_path}/b.json"))
+    assert defaults.parts == jobs.PARTS and defaults.xla == (False, True)
+    assert defaults.sizes == ((256, 512), (128, 256)) and defaults.conv_shape == (8, 64, 128, 256, 256)
+    assert defaults.pipeline_augment and defaults.pipeline_source_size == ""
+    settings = bench.settings_from_flags(parsed(
+        "--parts=pipeline,train,pipeline", "--xla=on", "--sizes=64x64,64x64,32x96", "--pairs=3",
+        "--nopipeline_augment", "--pipeline_source_size= 96x160", f"--output={tmp_path}/b.json"))
+    assert settings.parts == ("pipeline", "train") and settings.xla == (True,)
+    assert settings.sizes == ((64, 64), (32, 96)) and settings.pairs == 3
+    assert not settings.pipeline_augment and settings.pipeline_source_size == "96x160"
+
+
 def test_mixed_float16_is_skipped_with_a_note_without_a_gpu(tmp_path):
     settings = bench.settings_from_flags(parsed("--sizes=64x64", "--xla=off,on", f"--output={tmp_path}/b.json"))
-    jobs, skipped = bench.plan_jobs(settings, has_gpu=False)
-    assert all(job.precision != "mixed_float16" for job in jobs)
+    planned, skipped = jobs.plan_jobs(settings, has_gpu=False)
+    assert all(job.precision != "mixed_float16" for job in planned)
     assert [r["precision"] for r in skipped] == ["mixed_float16"] and "GPU" in skipped[0]["note"]
-    assert [job.precision for job in jobs if job.part == "peaks"] == ["float32", "bfloat16"]
-    with_gpu, _ = bench.plan_jobs(settings, has_gpu=True)
+    assert [job.precision for job in planned if job.part == "peaks"] == ["float32", "bfloat16"]
+    with_gpu, _ = jobs.plan_jobs(settings, has_gpu=True)
     trains = [job for job in with_gpu if job.part == "train"]
-    assert len(trains) == len(bench.PRECISIONS) * 2
+    assert len(trains) == len(jobs.PRECISIONS) * 2
     assert [job.precision for job in with_gpu if job.part == "peaks"] == ["float32", "bfloat16", "float16"]
-    assert all(bench.Job.parse(job.spec()) == job for job in with_gpu)
+    assert all(jobs.Job.parse(job.spec()) == job for job in with_gpu)
+
+
+def batches(count, pairs=2):
+    return tf.data.Dataset.from_tensors({"image1": tf.zeros([pairs, 4, 4, 3])}).repeat(count)
+
+
+def test_pipeline_rate_counts_the_pairs_of_the_timed_batches_only():
+    assert pipeline_pairs_per_second(batches(5), num_batches=3, warmup_batches=2) > 0
+    with pytest.raises(InputError, match="num_batches"):
+        pipeline_pairs_per_second(batches(5), num_batches=0)
+    with pytest.raises(InputError, match="ended before the timed batches"):
+        pipeline_pairs_per_second(batches(2), num_batches=3, warmup_batches=2)
+
+
+def pipeline_record(records):
+    (record,) = [r for r in records if r["part"] == "pipeline"]
+    assert record["status"] == "ok" and record["unit"] == "pairs/s"
+    assert math.isfinite(record["rate"]) and 0 < record["rate_low"] <= record["rate"] <= record["rate_high"]
+    return record
+
+
+PIPELINE = ["--parts=pipeline", "--sizes=64x64", "--pairs=2", "--synthetic_pairs=2", "--pipeline_batches=2",
+            "--warmup=1", "--repeats=2"]
+
+
+def test_the_pipeline_part_times_the_real_pipeline_with_and_without_augmentation(tmp_path, capsys):
+    output = tmp_path / "bench.json"
+    assert bench.main(["rmd-bench"], parsed(*PIPELINE, "--isolate=false", f"--output={output}")) == 0
+    augmented = pipeline_record(json.loads(output.read_text())["records"])
+    assert augmented["augment"] and augmented["source_size"] == "64x64" and augmented["batches_per_repeat"] == 2
+    assert "| augmented | 64x64 | pipeline |" in capsys.readouterr().out
+    argv = [*PIPELINE, "--isolate=false", "--nopipeline_augment", "--pipeline_source_size=96x160",
+            f"--output={output}"]
+    assert bench.main(["rmd-bench"], parsed(*argv)) == 0
+    report = json.loads(output.read_text())
+    plain = pipeline_record(report["records"])
+    assert not plain["augment"] and plain["source_size"] == "96x160"
+    assert report["settings"]["pipeline_augment"] is False
+    assert "| not augmented, from 96x160 PNGs | 64x64 | pipeline |" in capsys.readouterr().out
 
 
 TINY = [
@@ -160,7 +216,7 @@ def test_the_benchmark_runs_end_to_end_in_one_process(tmp_path, capsys):
     report = json.loads(output.read_text())
     records = report["records"]
     assert all(r["status"] == "ok" for r in records)
-    assert {r["part"] for r in records} == set(bench.PARTS)
+    assert {r["part"] for r in records} == set(jobs.PARTS)
     for record in records:
         assert math.isfinite(record["rate"]) and record["rate"] > 0, record
         assert record["rate_low"] <= record["rate"] <= record["rate_high"]
@@ -180,7 +236,7 @@ def test_the_benchmark_runs_end_to_end_in_one_process(tmp_path, capsys):
 
 def test_isolate_runs_a_job_in_its_own_process(tmp_path):
     settings = bench.settings_from_flags(parsed(*TINY, f"--output={tmp_path}/bench.json"))
-    records = bench.run_isolated(bench.Job("peaks", "bfloat16"), settings)
+    records = jobs.run_isolated(jobs.Job("peaks", "bfloat16"), settings)
     assert {(r["op"], r["dtype"]) for r in records} == {("conv3x3", "bfloat16"), ("matmul", "bfloat16")}
     assert all(r["status"] == "ok" and r["isolated"] for r in records)
     # The child's peak includes its start-up (TensorFlow imported); the growth is the job's own.
@@ -191,4 +247,11 @@ def test_isolate_runs_a_job_in_its_own_process(tmp_path):
 def test_a_failing_isolated_job_names_the_error(tmp_path):
     settings = bench.settings_from_flags(parsed(*TINY, f"--output={tmp_path}/bench.json"))
     with pytest.raises(RuntimeError, match="exit status 2: .*multiple of 32, got 60"):
-        bench.run_isolated(bench.Job("pipeline", size=(64, 60)), settings)
+        jobs.run_isolated(jobs.Job("pipeline", size=(64, 60)), settings)
+
+
+def test_an_isolated_pipeline_job_gets_the_pipeline_flags(tmp_path):
+    settings = bench.settings_from_flags(parsed(*PIPELINE, "--nopipeline_augment", "--pipeline_source_size=96x160",
+                                                f"--output={tmp_path}/bench.json"))
+    record = pipeline_record(jobs.run_isolated(jobs.Job("pipeline", size=(64, 64)), settings))
+    assert record["isolated"] and not record["augment"] and record["source_size"] == "96x160"

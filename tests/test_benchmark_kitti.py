@@ -1,4 +1,5 @@
-"""Tests for rmd_tf/evaluation/benchmarks/kitti.py on KITTI-format files written in tmp_path.
+"""Tests for rmd_tf/evaluation/benchmarks/kitti.py (and the split files and layout of
+rmd_tf/devkits/kitti.py) on KITTI-format files written in tmp_path.
 
 Calibration values are the real 2011_09_26 ones (1242 x 375 images); the Velodyne points are
 placed by inverting that calibration here, so each lands on a pixel the test chooses.
@@ -8,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from rmd_tf.devkits.kitti import SplitEntry, frames_by_drive, read_split, stereo_frames
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.evaluation.benchmarks import kitti
 from rmd_tf.evaluation.metrics import evaluate_image
@@ -241,7 +243,7 @@ def test_both_split_formats_keep_line_order(tmp_path):
     expected = [f"{DRIVE}/image_02/0000000069", f"{DRIVE}/image_03/0000000005", f"{DRIVE}/image_02/0000000003"]
     for split in (monodepth2, eigen):
         assert kitti.KittiEigen(tmp_path / "absent", split_file=split).names() == expected
-    assert kitti.read_eigen_split(eigen)[1] == kitti.SplitEntry(DATE, DRIVE, 5, 3)
+    assert kitti.read_eigen_split(eigen)[1] == SplitEntry(DATE, DRIVE, 5, 3)
 
 
 def test_default_split_file_and_its_absence(tmp_path):
@@ -270,6 +272,33 @@ def test_duplicate_and_empty_splits_are_refused(tmp_path):
     split.write_text("\n\n")
     with pytest.raises(FormatError, match="lists no images"):
         kitti.read_eigen_split(split)
+
+
+def test_preprocessing_reads_a_split_as_frames_per_drive(tmp_path):
+    # rmd-kitti uses both cameras of every listed frame: sides and repeated lines collapse.
+    other = "2011_09_28_drive_0001_sync"
+    split = tmp_path / "train_files.txt"
+    split.write_text(f"2011_09_28/{other} 7 r\n{DATE}/{DRIVE} 12 l\n\n{DATE}/{DRIVE} 3 r\n"
+                     f"{DATE}/{DRIVE} 12 r\n{DATE}/{DRIVE} 12 l\n{DATE}/{DRIVE}/image_02/data/0000000004.png\n")
+    entries = read_split(split, allow_repeats=True)
+    assert len(entries) == 5  # the second '12 l' counts once
+    assert frames_by_drive(entries) == {f"2011_09_28/{other}": [7], f"{DATE}/{DRIVE}": [3, 4, 12]}
+    with pytest.raises(FormatError, match=r"train_files\.txt:6: .* already listed on line 2"):
+        read_split(split)
+    split.write_text(f"{DATE}/{DRIVE} 12 l\n{DATE}/{DRIVE} twelve l\n")
+    with pytest.raises(FormatError, match=r"train_files\.txt:2: expected"):
+        read_split(split, allow_repeats=True)
+    with pytest.raises(FormatError, match="absent.txt: missing"):
+        read_split(tmp_path / "absent.txt", allow_repeats=True)
+
+
+def test_stereo_frames_lists_frames_with_both_images(tmp_path):
+    for camera, frames in ((2, (0, 1, 2)), (3, (1, 2, 3))):
+        for frame in frames:
+            write_image(frame_dir(tmp_path, f"image_0{camera}") / f"{frame:010d}.png")
+    (frame_dir(tmp_path, "image_02") / "0000000005.jpg").write_bytes(b"")
+    assert stereo_frames(tmp_path, ".png") == {f"{DATE}/{DRIVE}": [1, 2]}
+    assert stereo_frames(tmp_path, ".jpg") == {}
 
 
 def test_unknown_depth_kind_and_name(tmp_path):

@@ -1,11 +1,12 @@
-"""Tests for preprocess/calibration.py: KITTI raw calibration and Mannequin Challenge clip files."""
+"""Tests for rmd_tf/devkits/kitti_calibration.py and mannequin.py: KITTI raw calibration and
+Mannequin Challenge clip files."""
 
 import math
 
 import numpy as np
 import pytest
 
-from preprocess import calibration
+from rmd_tf.devkits import kitti_calibration, mannequin
 from rmd_tf.errors import FormatError, InputError
 
 P_RECT_02 = (
@@ -56,7 +57,7 @@ def write(tmp_path, name: str, text: str):
 # --------------------------------------------------------------------- KITTI
 def test_read_kitti_calib_parses_every_key(tmp_path):
     path = write(tmp_path, "calib_cam_to_cam.txt", cam_to_cam_text())
-    values = calibration.read_kitti_calib(path)
+    values = kitti_calibration.read_kitti_calib(path)
     assert values["calib_time"] == "09-Jan-2012 13:57:47"
     assert values["corner_dist"].tolist() == [0.0995]
     assert len(values) == 2 + 4 * 8
@@ -68,7 +69,7 @@ def test_read_kitti_calib_parses_every_key(tmp_path):
 
 def test_stereo_calibration_from_real_kitti_values(tmp_path):
     path = write(tmp_path, "calib_cam_to_cam.txt", cam_to_cam_text())
-    stereo = calibration.read_kitti_stereo(path)
+    stereo = kitti_calibration.read_kitti_stereo(path)
     # (44.85728 + 339.5242) / 721.5377, computed by hand.
     assert stereo.baseline == pytest.approx(0.5327254279, abs=1e-6)
     expected_K = [[721.5377, 0, 609.5593], [0, 721.5377, 172.854], [0, 0, 1]]
@@ -86,7 +87,7 @@ def test_stereo_calibration_from_real_kitti_values(tmp_path):
 
 
 def test_stereo_pose_reproduces_the_right_projection_matrix(tmp_path):
-    stereo = calibration.read_kitti_stereo(write(tmp_path, "c.txt", cam_to_cam_text()))
+    stereo = kitti_calibration.read_kitti_stereo(write(tmp_path, "c.txt", cam_to_cam_text()))
     P2 = np.array(P_RECT_02.split(), float).reshape(3, 4)
     P3 = np.array(P_RECT_03.split(), float).reshape(3, 4)
     rng = np.random.default_rng(0)
@@ -103,7 +104,7 @@ def test_stereo_pose_reproduces_the_right_projection_matrix(tmp_path):
 
 def test_blank_lines_are_allowed(tmp_path):
     path = write(tmp_path, "c.txt", "\n" + cam_to_cam_text().replace("\n", "\n\n") + "\n  \n")
-    assert calibration.read_kitti_stereo(path).image_size == (1242, 375)
+    assert kitti_calibration.read_kitti_stereo(path).image_size == (1242, 375)
 
 
 def test_missing_key_names_file_and_key(tmp_path):
@@ -111,13 +112,13 @@ def test_missing_key_names_file_and_key(tmp_path):
     text = "\n".join(line for line in lines if not line.startswith("P_rect_03"))
     path = write(tmp_path, "calib_cam_to_cam.txt", text)
     with pytest.raises(FormatError, match="P_rect_03") as error:
-        calibration.read_kitti_stereo(path)
+        kitti_calibration.read_kitti_stereo(path)
     assert str(path) in str(error.value)
 
 
 def test_missing_key_in_a_dict_names_the_key():
     with pytest.raises(FormatError, match="P_rect_02"):
-        calibration.kitti_stereo_calibration({"calib_time": "x"})
+        kitti_calibration.kitti_stereo_calibration({"calib_time": "x"})
 
 
 @pytest.mark.parametrize(
@@ -137,20 +138,20 @@ def test_malformed_line_names_file_and_line(tmp_path, replace, with_text):
     line = next(i for i, row in enumerate(text.splitlines(), 1) if with_text in row)
     path = write(tmp_path, "calib_cam_to_cam.txt", text)
     with pytest.raises(FormatError) as error:
-        calibration.read_kitti_calib(path)
+        kitti_calibration.read_kitti_calib(path)
     assert f"{path}:{line}:" in str(error.value)
 
 
 def test_empty_kitti_file_is_an_error(tmp_path):
     with pytest.raises(FormatError, match="no calibration entries"):
-        calibration.read_kitti_calib(write(tmp_path, "c.txt", "\n\n"))
+        kitti_calibration.read_kitti_calib(write(tmp_path, "c.txt", "\n\n"))
 
 
 def test_unrectified_pair_is_rejected(tmp_path):
     other = P_RECT_03.replace("1.728540e+02", "1.800000e+02")
     path = write(tmp_path, "c.txt", cam_to_cam_text(p_rect_03=other))
     with pytest.raises(FormatError, match="not rectified"):
-        calibration.read_kitti_stereo(path)
+        kitti_calibration.read_kitti_stereo(path)
 
 
 VELO_TO_CAM = """calib_time: 15-Mar-2012 11:37:16
@@ -163,7 +164,7 @@ delta_c: 0.000000e+00 0.000000e+00
 
 
 def test_read_velo_to_cam(tmp_path):
-    T = calibration.read_kitti_velo_to_cam(write(tmp_path, "calib_velo_to_cam.txt", VELO_TO_CAM))
+    T = kitti_calibration.read_kitti_velo_to_cam(write(tmp_path, "calib_velo_to_cam.txt", VELO_TO_CAM))
     assert T.shape == (4, 4)
     assert T[0, 1] == pytest.approx(-0.9999714)
     assert T[2, 0] == pytest.approx(0.9998621)
@@ -174,14 +175,14 @@ def test_read_velo_to_cam(tmp_path):
 def test_velo_to_cam_errors_name_the_file(tmp_path):
     no_t = write(tmp_path, "no_t.txt", VELO_TO_CAM.replace("T: ", "X: "))
     with pytest.raises(FormatError, match="'T'") as error:
-        calibration.read_kitti_velo_to_cam(no_t)
+        kitti_calibration.read_kitti_velo_to_cam(no_t)
     assert str(no_t) in str(error.value)
     short = write(tmp_path, "short.txt", VELO_TO_CAM.replace("T: -4.069766e-03 ", "T: "))
     with pytest.raises(FormatError, match=f"{short}:3:"):
-        calibration.read_kitti_velo_to_cam(short)
+        kitti_calibration.read_kitti_velo_to_cam(short)
     scaled = write(tmp_path, "scaled.txt", VELO_TO_CAM.replace("R: 7.533745e-03", "R: 2.0"))
     with pytest.raises(FormatError, match="orthonormal"):
-        calibration.read_kitti_velo_to_cam(scaled)
+        kitti_calibration.read_kitti_velo_to_cam(scaled)
 
 
 # -------------------------------------------------------- Mannequin Challenge
@@ -207,7 +208,7 @@ def clip_text() -> str:
 
 
 def test_read_mannequin_clip(tmp_path):
-    clip = calibration.read_mannequin_clip(write(tmp_path, "clip.txt", clip_text()))
+    clip = mannequin.read_mannequin_clip(write(tmp_path, "clip.txt", clip_text()))
     assert clip.url == "https://www.youtube.com/watch?v=abcdefghijk"
     assert clip.timestamps_us.dtype == np.int64
     assert clip.timestamps_us.tolist() == [66733, 100100, 133466]
@@ -220,17 +221,17 @@ def test_read_mannequin_clip(tmp_path):
 
 
 def test_mannequin_pixel_intrinsics():
-    K = calibration.mannequin_pixel_intrinsics(np.array([0.9, 1.6, 0.5, 0.48]), 1920, 1080)
+    K = mannequin.mannequin_pixel_intrinsics(np.array([0.9, 1.6, 0.5, 0.48]), 1920, 1080)
     # cx = 0.5 is the image centre: pixel (W - 1) / 2 = 959.5 with integer = pixel centre.
     np.testing.assert_allclose(K, [[1728.0, 0, 959.5], [0, 1728.0, 517.9], [0, 0, 1]])
     normalised = np.tile([0.9, 1.6, 0.5, 0.48], (3, 1))
-    batch = calibration.mannequin_pixel_intrinsics(normalised, 1920, 1080)
+    batch = mannequin.mannequin_pixel_intrinsics(normalised, 1920, 1080)
     assert batch.shape == (3, 3, 3)
     np.testing.assert_allclose(batch[2], K)
     with pytest.raises(InputError):
-        calibration.mannequin_pixel_intrinsics(np.zeros(3), 1920, 1080)
+        mannequin.mannequin_pixel_intrinsics(np.zeros(3), 1920, 1080)
     with pytest.raises(InputError):
-        calibration.mannequin_pixel_intrinsics(np.zeros(4), 0, 1080)
+        mannequin.mannequin_pixel_intrinsics(np.zeros(4), 0, 1080)
 
 
 @pytest.mark.parametrize(
@@ -251,7 +252,7 @@ def test_malformed_mannequin_line_names_file_and_line(tmp_path, mutate, message)
     lines[2] = " ".join(mutate(lines[2].split()))
     path = write(tmp_path, "clip.txt", "\n".join(lines))
     with pytest.raises(FormatError, match=message) as error:
-        calibration.read_mannequin_clip(path)
+        mannequin.read_mannequin_clip(path)
     assert f"{path}:3:" in str(error.value)
 
 
@@ -261,5 +262,5 @@ def test_malformed_mannequin_line_names_file_and_line(tmp_path, mutate, message)
 def test_mannequin_file_without_url_or_frames(tmp_path, text):
     path = write(tmp_path, "clip.txt", text)
     with pytest.raises(FormatError) as error:
-        calibration.read_mannequin_clip(path)
+        mannequin.read_mannequin_clip(path)
     assert str(path) in str(error.value)

@@ -195,12 +195,14 @@ def run_dir(tmp_path_factory):
     import tensorflow as tf
 
     from rmd_tf.model import build_relative_depthnet
-    from rmd_tf.train.config import TrainConfig
+    from rmd_tf.config_flags import override
+    from rmd_tf.run_dir import RunDir
+    from rmd_tf.train.config import TrainConfig, write_run_config
 
     folder = tmp_path_factory.mktemp("run")
     keras.utils.set_random_seed(3)
     model = build_relative_depthnet((64, 96))
-    (folder / "flags.json").write_text(TrainConfig(height=64, width=96).to_json())
+    write_run_config(RunDir(folder), override(TrainConfig(), height=64, width=96))
     tf.train.CheckpointManager(tf.train.Checkpoint(model=model), str(folder / "checkpoints"), 1).save(1)
     return folder
 

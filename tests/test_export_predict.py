@@ -11,7 +11,9 @@ import tensorflow as tf
 
 from rmd_tf.export.saved_model import export_saved_model
 from rmd_tf.model import build_relative_depthnet
-from rmd_tf.train.config import TrainConfig
+from rmd_tf.config_flags import override
+from rmd_tf.run_dir import RunDir
+from rmd_tf.train.config import TrainConfig, write_run_config
 
 HEIGHT, WIDTH = 64, 96
 
@@ -22,7 +24,7 @@ def run_dir(tmp_path_factory):
     folder = tmp_path_factory.mktemp("run")
     keras.utils.set_random_seed(5)
     model = build_relative_depthnet((HEIGHT, WIDTH))
-    (folder / "flags.json").write_text(TrainConfig(height=HEIGHT, width=WIDTH).to_json())
+    write_run_config(RunDir(folder), override(TrainConfig(), height=HEIGHT, width=WIDTH))
     manager = tf.train.CheckpointManager(tf.train.Checkpoint(model=model), str(folder / "checkpoints"), 1)
     manager.save(checkpoint_number=1)
     return folder, model

@@ -2,7 +2,7 @@
 failing preprocessing, and wrong or broken models and inputs for export, predict and evaluate.
 
 (Training under signals and bad batches: test_faults_training.py. The validator's matrix of bad
-records: test_manifest.py. Parsers under fuzzing: test_parser_fuzzing.py.)
+records: test_manifest_validation.py. Parsers under fuzzing: test_parser_fuzzing.py.)
 """
 
 import dataclasses
@@ -19,9 +19,12 @@ import tensorflow as tf
 from training_helpers import HEIGHT, WIDTH, tiny_config
 
 from preprocess import runner
-from rmd_tf.data.manifest import ManifestError, read_manifest
-from rmd_tf.data.synthetic_dataset import write_stereo_dataset
-from rmd_tf.train.config import TrainConfig
+from rmd_tf.config_flags import override
+from rmd_tf.data.manifest import read_manifest
+from rmd_tf.data.manifest_validation import ManifestError
+from rmd_tf.synthetic import write_stereo_dataset
+from rmd_tf.run_dir import RunDir
+from rmd_tf.train.config import TrainConfig, write_run_config
 from rmd_tf.train.trainer import Trainer
 
 
@@ -170,7 +173,7 @@ def foreign_saved_model(tmp_path_factory):
 def mismatched_run(tmp_path_factory):
     """A training-run folder whose checkpoint holds another model's variables."""
     folder = tmp_path_factory.mktemp("run")
-    (folder / "flags.json").write_text(TrainConfig(height=64, width=64).to_json())
+    write_run_config(RunDir(folder), override(TrainConfig(), height=64, width=64))
     model = tf.keras.Sequential([tf.keras.Input((4,)), tf.keras.layers.Dense(3)])
     tf.train.CheckpointManager(tf.train.Checkpoint(model=model), str(folder / "checkpoints"), 1).save(1)
     return folder

@@ -26,7 +26,7 @@ import pytest
 import tensorflow as tf
 from training_helpers import HEIGHT, WIDTH, tiny_config
 
-from rmd_tf.data.synthetic_dataset import write_stereo_dataset
+from rmd_tf.synthetic import write_stereo_dataset
 from rmd_tf.train import components
 from rmd_tf.train.trainer import Trainer, TrainingError
 

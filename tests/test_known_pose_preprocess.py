@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from preprocess.triangulation import calibrated_pair_points
-from rmd_tf.data import synthetic
-from rmd_tf.data.manifest import read_manifest, validate_manifest
+from rmd_tf import synthetic
+from rmd_tf.data.manifest import read_manifest
+from rmd_tf.data.manifest_validation import validate_manifest
 from rmd_tf.geometry import relative_pose
 
 

@@ -135,17 +135,58 @@ def assert_all_finite(result, gradients):
 def test_total_is_the_weighted_sum_of_the_terms(rng):
     config = losses.LossConfig()
     result, _ = total_and_gradients(loss_inputs(rng))
+    weights = config.weights
     expected = sum(
-        config.photometric_weight * result.terms[f"photometric/scale{s}"]
-        + config.ssim_weight * result.terms[f"ssim/scale{s}"]
-        + config.geometric_weight * result.terms[f"geometric/scale{s}"]
-        + config.smoothness_weight / s * result.terms[f"smoothness/scale{s}"]
+        weights["photometric"] * result.terms[f"photometric/scale{s}"]
+        + weights["ssim"] * result.terms[f"ssim/scale{s}"]
+        + weights["geometric"] * result.terms[f"geometric/scale{s}"]
+        + weights["smoothness"] / s * result.terms[f"smoothness/scale{s}"]
         for s in (1, 2, 4, 8)
     )
     np.testing.assert_allclose(result.total.numpy(), expected.numpy(), rtol=1e-5)
     for term in losses.TERMS:
         per_scale = sum(result.terms[f"{term}/scale{s}"] for s in (1, 2, 4, 8))
         np.testing.assert_allclose(result.terms[term].numpy(), per_scale.numpy(), rtol=1e-5)
+
+
+def test_the_default_weights_are_the_papers():
+    assert losses.LossConfig().weights == {"photometric": 0.15, "ssim": 0.85, "geometric": 0.1, "smoothness": 0.01}
+    assert [name for name, term in losses.TERMS.items() if term.divided_by_scale] == ["smoothness"]
+
+
+def test_a_zero_weight_takes_its_term_out_of_the_total():
+    config = losses.LossConfig(weights={**losses.LossConfig().weights, "ssim": 0.0})
+    without, _ = total_and_gradients(loss_inputs(np.random.default_rng(1234)), config)
+    full, _ = total_and_gradients(loss_inputs(np.random.default_rng(1234)))
+    ssim = sum(0.85 * full.terms[f"ssim/scale{s}"] for s in (1, 2, 4, 8))
+    assert np.all(ssim.numpy() > 0)
+    np.testing.assert_allclose(without.total.numpy(), (full.total - ssim).numpy(), rtol=1e-5)
+
+
+def test_a_registered_term_joins_the_total_and_the_terms(monkeypatch):
+    """The README's recipe: one function and one registry entry add a term."""
+
+    def depth_prior_term(reconstruction, config):
+        return tf.reduce_mean(tf.abs(reconstruction.relative_depth), axis=[1, 2, 3])
+
+    plain, _ = total_and_gradients(loss_inputs(np.random.default_rng(5), relative=0.3))
+    prior = losses.LossTerm("depth_prior", 0.5, "Weight of the |D_rel| prior.", depth_prior_term)
+    monkeypatch.setitem(losses.TERMS, "depth_prior", prior)
+    config = losses.LossConfig()
+    assert config.weights["depth_prior"] == 0.5
+    result, gradients = total_and_gradients(loss_inputs(np.random.default_rng(5), relative=0.3), config)
+    assert_all_finite(result, gradients)
+    # D_rel is 0.3 everywhere: 0.3 per view, two views, at each of the four scales.
+    for s in (1, 2, 4, 8):
+        np.testing.assert_allclose(result.terms[f"depth_prior/scale{s}"].numpy(), 0.6, rtol=1e-6)
+    np.testing.assert_allclose(result.total.numpy(), (plain.total + 0.5 * 0.6 * 4).numpy(), rtol=1e-5)
+
+
+def test_a_weight_per_registered_term_is_required():
+    with pytest.raises(ValueError, match="one weight per term"):
+        losses.LossConfig(weights={"photometric": 1.0})
+    with pytest.raises(ValueError, match="one weight per term"):
+        losses.LossConfig(weights={**losses.LossConfig().weights, "unknown": 1.0})
 
 
 def test_the_right_depth_lowers_the_loss(rng):

@@ -11,14 +11,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from preprocess.calibration import (
-    kitti_stereo_calibration,
-    read_kitti_calib,
-    read_kitti_velo_to_cam,
-    read_mannequin_clip,
-)
 from preprocess.colmap import read_model, sparse_views
-from rmd_tf.data.manifest import read_manifest, validate_manifest
+from rmd_tf.data.manifest import read_manifest
+from rmd_tf.data.manifest_validation import validate_manifest
+from rmd_tf.devkits.kitti_calibration import kitti_stereo_calibration, read_kitti_calib, read_kitti_velo_to_cam
+from rmd_tf.devkits.mannequin import read_mannequin_clip
 from rmd_tf.errors import RmdError
 from rmd_tf.evaluation.benchmarks.folder import read_pfm
 from rmd_tf.evaluation.benchmarks.kitti import read_eigen_split

@@ -9,10 +9,9 @@ import cv2
 import numpy as np
 import pytest
 import tensorflow as tf
-from absl import flags
 
+from rmd_tf import synthetic
 from rmd_tf.data import pipeline as pl
-from rmd_tf.data import synthetic
 from rmd_tf.data.augment import (
     AugmentationConfig,
     GeometryParams,
@@ -21,7 +20,8 @@ from rmd_tf.data.augment import (
     resize_view,
     sample_augmentation,
 )
-from rmd_tf.data.manifest import Manifest, ManifestError, PairRecord, write_manifest
+from rmd_tf.data.manifest import Manifest, PairRecord, write_manifest
+from rmd_tf.data.manifest_validation import ManifestError
 from rmd_tf.errors import InputError
 from rmd_tf.geometry import flip_intrinsics, relative_pose, warp
 
@@ -394,16 +394,3 @@ def test_bad_weights_are_refused(stereo, tmp_path, weights):
     path = manifest_file(stereo, tmp_path, [record(stereo)])
     with pytest.raises(InputError, match="weight"):
         pl.make_dataset([path, path], weights, pl.PipelineConfig(**SMALL))
-
-
-# ------------------------------------------------------------ benchmark
-def test_benchmark_and_cli(stereo, tmp_path, capsys):
-    path = manifest_file(stereo, tmp_path, [record(stereo)])
-    dataset = pl.make_dataset([path], config=pl.PipelineConfig(**SMALL, batch_size=2))
-    assert pl.benchmark_pipeline(dataset, 3) > 0
-    flag_values = flags.FlagValues()
-    pl.define_flags(flag_values)
-    argv = flag_values(["pipeline", f"--manifests={path},{path}", "--weights=1,3", "--height=32",
-                        "--width=64", "--batch_size=2", "--num_batches=2"])
-    assert pl.main(argv, flag_values) == 0
-    assert "pairs/s" in capsys.readouterr().out

@@ -10,7 +10,7 @@ import pytest
 
 from preprocess import colmap
 from preprocess.pairs import camera_centre
-from rmd_tf.data import synthetic
+from rmd_tf import synthetic
 from rmd_tf.data.manifest import read_manifest
 
 KINDS = ("indoor", "outdoor")

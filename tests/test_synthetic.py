@@ -6,8 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rmd_tf import geometry
-from rmd_tf.data import synthetic
+from rmd_tf import geometry, synthetic
 from rmd_tf.errors import InputError
 
 HEIGHT, WIDTH = 240, 320

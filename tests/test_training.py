@@ -12,8 +12,8 @@ import pytest
 import tensorflow as tf
 from training_helpers import HEIGHT, WIDTH, evaluate, tiny_config
 
-from rmd_tf.data.synthetic_dataset import write_stereo_dataset
 from rmd_tf.model import build_relative_depthnet
+from rmd_tf.synthetic import write_stereo_dataset
 from rmd_tf.train.restore import load_trained_model
 from rmd_tf.train.schedule import paper_learning_rate
 from rmd_tf.train.trainer import Trainer, TrainingError

@@ -4,11 +4,12 @@ import keras
 import numpy as np
 import tensorflow as tf
 
+from rmd_tf.config_flags import override
 from rmd_tf.data.manifest import read_manifest
-from rmd_tf.data.synthetic_dataset import ground_truth_depth
 from rmd_tf.evaluation.metrics import evaluate_image
 from rmd_tf.image_io import read_rgb
 from rmd_tf.losses import LossConfig
+from rmd_tf.synthetic import ground_truth_depth
 from rmd_tf.train.config import TrainConfig
 from rmd_tf.train.step import compute_loss
 
@@ -38,7 +39,7 @@ def tiny_config(manifest, model_dir, **changes) -> TrainConfig:
         loss_jit_compile=False,
     )
     settings.update(changes)
-    return TrainConfig(**settings)
+    return override(TrainConfig(), **settings)
 
 
 def manifest_batch(manifest_path) -> dict:

@@ -1,6 +1,8 @@
 """`rmd-bench`: how fast this device trains, serves and feeds Relative DepthNet.
 
 `flops` counts the model's FLOPs from its layers, `measure` times each part (device
-peaks, training step, SavedModel inference, tf.data pipeline), `main` is the CLI that
-runs the configurations and writes the table and the JSON.
+peaks, training step, SavedModel inference, tf.data pipeline), `jobs` plans the
+configurations and runs each (in its own process with --isolate), `report` derives
+GFLOP/s and fractions of peak and makes the table, `main` is the CLI: flags, `Settings`,
+and the run that writes the table and the JSON.
 """

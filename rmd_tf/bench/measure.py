@@ -9,6 +9,7 @@ the timed calls, its spread the work over the slowest and the fastest call.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import platform
 import resource
@@ -24,13 +25,14 @@ import numpy as np
 import tensorflow as tf
 
 from rmd_tf.bench.flops import model_forward_flops
-from rmd_tf.data.pipeline import PipelineConfig, benchmark_pipeline, make_dataset
-from rmd_tf.data.synthetic_dataset import write_stereo_dataset
+from rmd_tf.data.pipeline import PipelineConfig, make_dataset
 from rmd_tf.errors import InputError
 from rmd_tf.export.saved_model import export_saved_model
+from rmd_tf.losses import LossConfig
 from rmd_tf.model import build_relative_depthnet
+from rmd_tf.synthetic import write_stereo_dataset
 from rmd_tf.train.components import build_optimizer, cpu_has_bfloat16
-from rmd_tf.train.config import TrainConfig
+from rmd_tf.train.config import OptimizerConfig
 from rmd_tf.train.step import TrainStep
 
 # The dtype of the conv peak that a Keras policy's matmuls and convolutions run in.
@@ -214,11 +216,9 @@ def train_rate(
     """
     keras.mixed_precision.set_global_policy(precision)
     keras.utils.set_random_seed(0)
-    config = TrainConfig(height=height, width=width, batch_size=pairs, precision=precision,
-                         jit_compile=jit_compile)
     model = build_relative_depthnet((height, width))
-    optimizer = build_optimizer(config, warmup + repeats, precision, tf.distribute.get_strategy())
-    step = TrainStep(model, optimizer, config.loss_config(), global_batch_size=pairs, jit_compile=jit_compile)
+    optimizer = build_optimizer(OptimizerConfig(), warmup + repeats, precision, tf.distribute.get_strategy())
+    step = TrainStep(model, optimizer, LossConfig(), global_batch_size=pairs, jit_compile=jit_compile)
     with tf.device(compute_device()):
         batch = {key: tf.identity(value) for key, value in random_batch(pairs, height, width).items()}
     skipped = []
@@ -277,21 +277,61 @@ def inference_rate(
 
 
 # ------------------------------------------------------------------- pipeline
-def pipeline_rate(
-    height: int, width: int, pairs: int, synthetic_pairs: int, batches: int, warmup: int, repeats: int
-) -> dict:
-    """Pairs/s of the augmented tf.data pipeline (`rmd_tf.data.pipeline`) in batches of `pairs`.
+def pipeline_pairs_per_second(dataset: tf.data.Dataset, num_batches: int, warmup_batches: int = 2) -> float:
+    """Pairs per second that `dataset` delivers, timed over `num_batches` after a warm-up.
 
-    Renders `synthetic_pairs` synthetic outdoor stereo pairs at height x width as PNG files
-    (cycled by the pipeline), writes their manifest, and times `benchmark_pipeline` over
-    `batches` batches, `repeats` times, each on a fresh iterator after `warmup` batches.
+    Args:
+        dataset: batches with an "image1" entry [B, H, W, 3] (`rmd_tf.data.pipeline.make_dataset`).
+        num_batches: batches timed, on a fresh iterator.
+        warmup_batches: batches drawn first and not timed.
+
+    Raises:
+        InputError: when num_batches < 1 or the dataset ends before one timed batch.
+    """
+    if num_batches < 1:
+        raise InputError(f"num_batches must be >= 1, got {num_batches}")
+    iterator = iter(dataset)
+    for _ in range(warmup_batches):
+        next(iterator, None)
+    pairs, start = 0, time.perf_counter()
+    for batch in itertools.islice(iterator, num_batches):
+        pairs += int(batch["image1"].shape[0])
+    elapsed = time.perf_counter() - start
+    if pairs == 0:
+        raise InputError("the dataset ended before the timed batches")
+    return pairs / elapsed
+
+
+def pipeline_rate(
+    height: int,
+    width: int,
+    pairs: int,
+    synthetic_pairs: int,
+    batches: int,
+    warmup: int,
+    repeats: int,
+    augment: bool = True,
+    source_size: tuple[int, int] | None = None,
+) -> dict:
+    """Pairs/s of the tf.data pipeline (`rmd_tf.data.pipeline`) in batches of `pairs` at height x width.
+
+    Renders `synthetic_pairs` synthetic outdoor stereo pairs as PNG files (cycled by the
+    pipeline), writes their manifest, and times `pipeline_pairs_per_second` over `batches`
+    batches, `repeats` times, each on a fresh iterator after `warmup` batches.
+
+    Args:
+        augment: whether the pipeline augments (flip, scale and crop, colour jitter).
+        source_size: (height, width) the PNGs are rendered at, which the pipeline decodes and
+            resizes; None: height x width.
     """
     if synthetic_pairs < 1:
         raise InputError(f"synthetic_pairs must be >= 1, got {synthetic_pairs}")
+    source_height, source_width = source_size or (height, width)
     with tempfile.TemporaryDirectory() as folder:
-        manifest = write_stereo_dataset(folder, "outdoor", list(range(synthetic_pairs)), height, width)
-        config = PipelineConfig(height=height, width=width, batch_size=pairs, augment=True)
+        manifest = write_stereo_dataset(folder, "outdoor", list(range(synthetic_pairs)), source_height, source_width)
+        config = PipelineConfig(height=height, width=width, batch_size=pairs, augment=augment)
         dataset = make_dataset([manifest], config=config)
-        rates = sorted(benchmark_pipeline(dataset, batches, warmup) for _ in range(repeats))
+        rates = sorted(pipeline_pairs_per_second(dataset, batches, warmup) for _ in range(repeats))
     return {"rate": statistics.median(rates), "rate_low": rates[0], "rate_high": rates[-1],
-            "unit": "pairs/s", "batches_per_repeat": batches}
+            "unit": "pairs/s", "batches_per_repeat": batches, "augment": augment,
+            "source_size": f"{source_height}x{source_width}"}

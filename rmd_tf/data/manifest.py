@@ -19,11 +19,14 @@ Format (UTF-8 JSON), version 1, one pair record per line so files stay greppable
 
 Reading is strict about structure and types (unknown fields are errors, so a misspelt
 optional field is not silently dropped) but accepts the non-standard JSON tokens NaN and
-Infinity, so that `validate_manifest` can name the record that holds them. Writing refuses
-non-finite numbers: the files it writes are standard JSON.
+Infinity, so that the validator can name the record that holds them. Writing refuses
+non-finite numbers: the files it writes are standard JSON. `PairRecord.to_json` and
+`PairRecord.from_json` are the one place a record meets JSON (the preprocessing runner's
+result.json holds the same records).
 
-The validator lives in `rmd_tf.data.manifest_validation` and is re-exported here.
-CLI: `python -m rmd_tf.data.manifest --manifest=FILE` prints every problem (exit status 1).
+This module knows the format only; the value checks are in `rmd_tf.data.manifest_validation`
+(which imports this one, never the reverse) and the command-line validator
+`rmd-validate-manifest` is `rmd_tf.data.validate_manifest`.
 """
 
 from __future__ import annotations
@@ -35,21 +38,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from absl import app, flags
 
-from rmd_tf.data.manifest_validation import (
-    ManifestError,
-    Problem,
-    require_valid,
-    validate_manifest,
-)
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_text_atomic
 
 __all__ = [
     "FORMAT", "VERSION", "SUPPORTED_VERSIONS", "PairRecord", "Manifest", "read_manifest",
-    "write_manifest", "validate_manifest", "require_valid", "Problem", "ManifestError",
-    "check_file", "define_flags", "main",
+    "write_manifest",
 ]
 
 FORMAT = "rmd_tf.manifest"
@@ -62,6 +57,7 @@ _REQUIRED_FIELDS = (
     "median_depth1", "median_depth2", "height", "width", "dataset",
 )
 _OPTIONAL_FIELDS = ("num_points1", "num_points2")
+_MATRIX_SIZES = {"K1": 3, "K2": 3, "T_2_from_1": 4}
 
 
 @dataclasses.dataclass(eq=False)
@@ -94,6 +90,61 @@ class PairRecord:
             return NotImplemented
         names = [field.name for field in dataclasses.fields(self)]
         return all(_same(getattr(self, name), getattr(other, name)) for name in names)
+
+    def to_json(self, where: str = "PairRecord") -> dict:
+        """The record as its JSON object: matrices as nested lists, absent optional fields left out.
+
+        Args:
+            where: how an error names the record (the manifest writer passes `pairs[i]`).
+
+        Returns:
+            A dict of plain Python values (numbers may still be non-finite; the caller's
+            `json.dumps` decides whether that is allowed).
+
+        Raises:
+            InputError: when a matrix has the wrong shape.
+        """
+        data = {}
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, np.ndarray):
+                size = _MATRIX_SIZES[field.name]
+                if value.shape != (size, size):
+                    raise InputError(f"{where}.{field.name} must be {size}x{size}, got {value.shape}")
+                value = value.tolist()
+            elif isinstance(value, (np.integer, np.floating)):
+                value = value.item()
+            if value is not None or field.name not in _OPTIONAL_FIELDS:
+                data[field.name] = value
+        return data
+
+    @classmethod
+    def from_json(cls, item: object, where: str) -> PairRecord:
+        """Parses one JSON record strictly: every required field, no unknown ones, the right types.
+
+        Args:
+            item: the decoded JSON value of the record.
+            where: how errors name the record, e.g. `manifest.json: pairs[3]`.
+
+        Raises:
+            FormatError: naming `where`, the scene (when readable) and the field.
+        """
+        item = _expect(item, dict, "an object", where)
+        if isinstance(item.get("scene"), str):
+            where += f" (scene {item['scene']!r})"
+        _check_fields(item, _REQUIRED_FIELDS, _OPTIONAL_FIELDS, where)
+        values = {}
+        for name, value in item.items():
+            at = f"{where}, field {name!r}"
+            if name in ("scene", "image1", "image2", "dataset"):
+                values[name] = _expect(value, str, "a string", at)
+            elif name in _MATRIX_SIZES:
+                values[name] = _matrix(value, _MATRIX_SIZES[name], at)
+            elif name.startswith("median_depth"):
+                values[name] = float(_expect(value, (int, float), "a number", at))
+            else:
+                values[name] = _expect(value, int, "an integer", at)
+        return cls(**values)
 
 
 @dataclasses.dataclass
@@ -146,27 +197,8 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
     _check_fields(data, _TOP_LEVEL_FIELDS, (), f"{path}")
     dataset = _expect(data["dataset"], str, "a string", f"{path}: field 'dataset'")
     pairs = _expect(data["pairs"], list, "an array", f"{path}: field 'pairs'")
-    records = [_parse_record(item, f"{path}: pairs[{index}]") for index, item in enumerate(pairs)]
+    records = [PairRecord.from_json(item, f"{path}: pairs[{index}]") for index, item in enumerate(pairs)]
     return Manifest(dataset, records, path)
-
-
-def _parse_record(item: object, where: str) -> PairRecord:
-    item = _expect(item, dict, "an object", where)
-    if isinstance(item.get("scene"), str):
-        where += f" (scene {item['scene']!r})"
-    _check_fields(item, _REQUIRED_FIELDS, _OPTIONAL_FIELDS, where)
-    values = {}
-    for name, value in item.items():
-        at = f"{where}, field {name!r}"
-        if name in ("scene", "image1", "image2", "dataset"):
-            values[name] = _expect(value, str, "a string", at)
-        elif name in ("K1", "K2", "T_2_from_1"):
-            values[name] = _matrix(value, 4 if name == "T_2_from_1" else 3, at)
-        elif name.startswith("median_depth"):
-            values[name] = float(_expect(value, (int, float), "a number", at))
-        else:
-            values[name] = _expect(value, int, "an integer", at)
-    return PairRecord(**values)
 
 
 def _check_fields(item: dict, required: Sequence[str], optional: Sequence[str], where: str) -> None:
@@ -222,69 +254,9 @@ def write_manifest(path: str | os.PathLike, manifest: Manifest) -> None:
 
 
 def _record_json(record: PairRecord, index: int) -> str:
-    data = {}
-    for field in dataclasses.fields(record):
-        value = getattr(record, field.name)
-        if isinstance(value, np.ndarray):
-            size = 4 if field.name == "T_2_from_1" else 3
-            if value.shape != (size, size):
-                raise InputError(
-                    f"pairs[{index}].{field.name} must be {size}x{size}, got {value.shape}"
-                )
-            value = value.tolist()
-        elif isinstance(value, (np.integer, np.floating)):
-            value = value.item()
-        if value is not None or field.name not in _OPTIONAL_FIELDS:
-            data[field.name] = value
+    data = record.to_json(f"pairs[{index}]")
     try:
         return json.dumps(data, allow_nan=False, ensure_ascii=False)
     except (ValueError, TypeError) as error:
         where = f"pairs[{index}] (scene {record.scene!r})"
         raise InputError(f"{where} cannot be written: {error}") from error
-
-
-
-# ----------------------------------------------------------------------- CLI
-def check_file(path: str | os.PathLike, check_images: bool = True, decode: bool = False) -> int:
-    """Reads and validates the manifest at `path`, printing every problem.
-
-    Returns:
-        The exit status: 0 when the manifest is valid, 1 otherwise.
-    """
-    try:
-        manifest = read_manifest(path)
-    except (FormatError, OSError) as error:
-        print(f"error: {error}")
-        return 1
-    problems = validate_manifest(manifest, check_images=check_images, decode=decode)
-    for problem in problems:
-        print(problem)
-    print(f"{manifest.path}: {len(manifest.pairs)} pair(s), {len(problems)} problem(s)")
-    return 1 if problems else 0
-
-
-def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
-    """Defines the CLI's flags (when run as a program, or in tests on their own FlagValues)."""
-    define = dict(flag_values=flag_values)
-    flags.DEFINE_string("manifest", None, "Manifest JSON file to validate.", **define)
-    flags.DEFINE_boolean("check_images", True, "Check the images and their sizes.", **define)
-    flags.DEFINE_boolean("decode", False, "Decode every image (finds truncated files).", **define)
-    flags.mark_flag_as_required("manifest", flag_values=flag_values)
-
-
-def main(argv: Sequence[str], flag_values: flags.FlagValues = flags.FLAGS) -> int:
-    """absl entry point: validates --manifest; exit status 1 when it has problems."""
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
-    return check_file(flag_values.manifest, flag_values.check_images, flag_values.decode)
-
-
-def run() -> None:
-    """Console entry point `rmd-validate-manifest`."""
-    # Flags are defined only here, so an app importing this module keeps its own --manifest.
-    define_flags()
-    app.run(main)
-
-
-if __name__ == "__main__":
-    run()

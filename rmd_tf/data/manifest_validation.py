@@ -3,7 +3,8 @@
 `validate_manifest` checks values (finite, well-formed intrinsics and poses, μ > 0) and, when
 asked, that each image exists, is an 8-bit colour image (RGB or palette PNG, colour JPEG) of the
 record's size, and is not smaller than the training size. `require_valid` turns the problems into
-one `ManifestError`. `rmd_tf.data.manifest` re-exports all four names.
+one `ManifestError`. This module reads records of `rmd_tf.data.manifest`, which never imports it;
+the command-line tool over it is `rmd_tf.data.validate_manifest`.
 
 Grayscale, 16-bit and alpha-channel images are problems rather than silently converted: in an
 image slot they are almost always a mistake upstream (a depth map or mask in place of the photo,
@@ -19,15 +20,12 @@ import os
 import struct
 from collections.abc import Sequence
 from pathlib import Path, PurePosixPath, PureWindowsPath
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
+from rmd_tf.data.manifest import Manifest, PairRecord
 from rmd_tf.errors import FormatError, InputError
-
-if TYPE_CHECKING:  # manifest.py imports this module; the types are only needed for annotations
-    from rmd_tf.data.manifest import Manifest, PairRecord
 
 # Largest accepted max |R^T R - I| of a pose rotation; poses printed with ~6 digits pass.
 ROTATION_TOLERANCE = 1e-3

@@ -20,21 +20,20 @@ Batch (every entry has a static shape, batch size B, training size H x W):
     dataset [B] int32: position of the record's manifest in the list given to `make_dataset`
     record [B] int32: index of the record in its manifest
 
-CLI (throughput): python -m rmd_tf.data.pipeline --manifests=a.json,b.json --weights=1,1
+Throughput: `rmd-bench --parts=pipeline` (rmd_tf.bench).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import os
-import time
 from collections.abc import Sequence
 
 import numpy as np
 import tensorflow as tf
-from absl import app, flags, logging
+from absl import logging
 
+from rmd_tf.config_flags import setting
 from rmd_tf.data.augment import (
     RNG_ALGORITHM,
     AugmentationConfig,
@@ -43,7 +42,8 @@ from rmd_tf.data.augment import (
     resize_view,
     sample_augmentation,
 )
-from rmd_tf.data.manifest import Manifest, ManifestError, read_manifest, validate_manifest
+from rmd_tf.data.manifest import Manifest, read_manifest
+from rmd_tf.data.manifest_validation import ManifestError, validate_manifest
 from rmd_tf.errors import InputError
 
 # Sizes must divide by the encoder's total stride.
@@ -55,6 +55,8 @@ _INDEX_STREAM, _AUGMENTATION_STREAM = 1, 2
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
     """How pairs are sampled, prepared and batched.
+
+    The fields with a help text are `rmd-train` flags as well (`rmd_tf.config_flags`).
 
     Attributes:
         height, width: training size (the paper: 256 x 512), multiples of 32.
@@ -72,14 +74,14 @@ class PipelineConfig:
         deterministic: keep the element order under parallelism (content is seeded either way).
     """
 
-    height: int = 256
-    width: int = 512
-    batch_size: int = 12
-    augment: bool = True
+    height: int = setting(256, "Training image height (multiple of 32).")
+    width: int = setting(512, "Training image width (multiple of 32).")
+    batch_size: int = setting(12, "View pairs per step over all replicas (paper: 12 pairs = 24 images).")
+    augment: bool = setting(True, "Flip, scale+crop and colour augmentation (paper's recipe).")
     augmentation: AugmentationConfig = AugmentationConfig()
     views_per_scene: int | None = None
     shuffle: bool = True
-    seed: int = 0
+    seed: int = setting(0, "Seed of the weights' initialisation and the data pipeline.")
     repeat: bool = True
     num_parallel_calls: int = tf.data.AUTOTUNE
     deterministic: bool = True
@@ -376,66 +378,3 @@ def _normalised_weights(weights: Sequence[float] | None, count: int) -> list[flo
     if not all(np.isfinite(w) and w >= 0 for w in weights) or sum(weights) <= 0:
         raise InputError(f"weights must be finite, >= 0 and not all 0, got {weights}")
     return [w / sum(weights) for w in weights]
-
-
-def benchmark_pipeline(
-    dataset: tf.data.Dataset, num_batches: int, warmup_batches: int = 2
-) -> float:
-    """Pairs per second that `dataset` delivers, timed over `num_batches` after a warm-up.
-
-    Raises:
-        InputError: when num_batches < 1 or the dataset ends before one timed batch.
-    """
-    if num_batches < 1:
-        raise InputError(f"num_batches must be >= 1, got {num_batches}")
-    iterator = iter(dataset)
-    for _ in range(warmup_batches):
-        next(iterator, None)
-    pairs, start = 0, time.perf_counter()
-    for batch in itertools.islice(iterator, num_batches):
-        pairs += int(batch["image1"].shape[0])
-    elapsed = time.perf_counter() - start
-    if pairs == 0:
-        raise InputError("the dataset ended before the timed batches")
-    return pairs / elapsed
-
-
-# ----------------------------------------------------------------------- CLI
-def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
-    """Defines the benchmark CLI's flags."""
-    define = dict(flag_values=flag_values)
-    flags.DEFINE_list("manifests", None, "Comma-separated manifest files.", **define)
-    flags.DEFINE_list("weights", None, "Sampling weight per manifest (default: equal).", **define)
-    flags.DEFINE_integer("height", 256, "Training height (multiple of 32).", **define)
-    flags.DEFINE_integer("width", 512, "Training width (multiple of 32).", **define)
-    flags.DEFINE_integer("batch_size", 12, "Pairs per batch.", **define)
-    flags.DEFINE_integer("num_batches", 50, "Batches to time.", **define)
-    flags.DEFINE_boolean("augment", True, "Apply the augmentation.", **define)
-    flags.DEFINE_integer("views_per_scene", None, "Pairs drawn per scene and epoch.", **define)
-    flags.DEFINE_integer("seed", 0, "Seed.", **define)
-    flags.DEFINE_boolean("skip_bad_records", False, "Skip bad records, do not stop.", **define)
-    flags.mark_flag_as_required("manifests", flag_values=flag_values)
-
-
-def main(argv: Sequence[str], flag_values: flags.FlagValues = flags.FLAGS) -> int:
-    """absl entry point: prints the pipeline's throughput in pairs/s."""
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
-    config = PipelineConfig(
-        height=flag_values.height, width=flag_values.width, batch_size=flag_values.batch_size,
-        augment=flag_values.augment, views_per_scene=flag_values.views_per_scene,
-        seed=flag_values.seed,
-    )
-    weights = None if flag_values.weights is None else [float(w) for w in flag_values.weights]
-    dataset = make_dataset(flag_values.manifests, weights, config, flag_values.skip_bad_records)
-    rate = benchmark_pipeline(dataset, flag_values.num_batches)
-    print(
-        f"{rate:.1f} pairs/s: {flag_values.num_batches} batches of {config.batch_size} at "
-        f"{config.height}x{config.width}, augment={config.augment}, {os.cpu_count()} CPU(s)"
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    define_flags()
-    app.run(main)

@@ -15,12 +15,12 @@
 6. writes report.md and figures/ (examples.png, loss.png) into the workspace.
 
 Rerunning the same command continues: finished steps are skipped and training resumes from
-its last checkpoint.
+its last checkpoint. The training flags are rmd-train's (same names and help) with the demo's
+defaults (`DEMO_OVERRIDES`); --seed seeds the rendered scenes too.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -29,6 +29,7 @@ import numpy as np
 import tensorflow as tf
 from absl import flags
 
+from rmd_tf import config_flags
 from rmd_tf.cli import run_app
 from rmd_tf.demo import figures
 from rmd_tf.demo.workspace import (
@@ -52,27 +53,38 @@ from rmd_tf.evaluation.evaluate import (
 from rmd_tf.evaluation.metrics import METRICS
 from rmd_tf.evaluation.tables import METRIC_HEADERS
 from rmd_tf.fileio import write_text_atomic
+from rmd_tf.run_dir import RunDir
+from rmd_tf.train.config import TrainConfig
 
 FLAGS = flags.FLAGS
 TRAINING_SUMMARY = "demo_training.json"
 
+# The demo's training: rmd-train's settings with these changes (minutes on 2 cores, no download).
+DEMO_OVERRIDES = {
+    "height": 96,
+    "width": 128,
+    "batch_size": 4,
+    "max_steps": 2000,
+    "max_minutes": 10.0,
+    # The paper's 1e-4 is for 25 epochs from ImageNet weights; a short run from scratch learns faster.
+    "learning_rate": 1e-3,
+    # ImageNet weights need a download; a local .h5/.keras file works (see the README).
+    "encoder_weights": "none",
+    "checkpoint_every_steps": 100,
+    "summary_every_steps": 5,
+    "image_summary_every_steps": 200,
+}
+DEMO_TRAINING = config_flags.override(TrainConfig(), **DEMO_OVERRIDES)
+# rmd-train's flags the demo has as well (--minutes is its --max_minutes).
+TRAINING_FLAGS = ("max_steps", "height", "width", "batch_size", "learning_rate", "encoder_weights", "precision",
+                  "seed", "bn_recalibration_batches")
+
 
 def define_flags() -> None:
     flags.DEFINE_string("workspace", "rmd_demo", "Workspace folder (created; a rerun continues in it).")
-    flags.DEFINE_float("minutes", 10.0, "Training time limit in minutes (0: until --max_steps).")
-    flags.DEFINE_integer("max_steps", 2000, "Training steps at most; the learning rate decays over them.")
-    flags.DEFINE_integer("height", 96, "Training height (multiple of 32).")
-    flags.DEFINE_integer("width", 128, "Training width (multiple of 32).")
-    flags.DEFINE_integer("batch_size", 4, "View pairs per step.")
-    flags.DEFINE_float("learning_rate", 1e-3, "Initial Adam learning rate (the paper's 1e-4 is for 25 epochs "
-                       "from ImageNet weights; a short run from scratch learns faster with 1e-3).")
-    flags.DEFINE_string("encoder_weights", "none", "ResNet50 weights: none, or a local .h5/.keras file "
-                        "(see the README for getting ImageNet weights onto an offline machine).")
-    flags.DEFINE_enum("precision", "auto", ["auto", "float32", "mixed_bfloat16", "mixed_float16"],
-                      "Training precision (auto: bf16 on CPUs with AMX/AVX512-BF16).")
-    flags.DEFINE_integer("seed", 0, "Seed of the scenes, the initialisation and the data order.")
-    flags.DEFINE_integer("bn_recalibration_batches", 50, "Batches over which batch-norm statistics are "
-                         "recomputed for the final weights (0: keep the moving averages).")
+    flags.DEFINE_float("minutes", DEMO_TRAINING.schedule.max_minutes,
+                       "Training time limit in minutes (0: until --max_steps).")
+    config_flags.define_flags(DEMO_TRAINING, only=TRAINING_FLAGS)
     flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per depth range.")
     flags.DEFINE_integer("sequences", 3, "Moving-camera sequences per depth range.")
     flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.")
@@ -82,36 +94,25 @@ def define_flags() -> None:
     flags.DEFINE_integer("examples", 2, "Test images per range in figures/examples.png.")
 
 
-@dataclasses.dataclass(frozen=True)
-class TrainingOptions:
-    height: int = 96
-    width: int = 128
-    batch_size: int = 4
-    max_steps: int = 2000
-    minutes: float = 10.0
-    learning_rate: float = 1e-3
-    encoder_weights: str = "none"
-    precision: str = "auto"
-    seed: int = 0
-    bn_recalibration_batches: int = 50
+def training_config() -> TrainConfig:
+    """The demo's training settings with the values of its command line."""
+    config = config_flags.from_flags(DEMO_TRAINING, FLAGS, only=TRAINING_FLAGS)
+    return config_flags.override(config, max_minutes=FLAGS.minutes)
 
 
-def train_model(run_dir: Path, manifests: list[Path], options: TrainingOptions, scale_transform: bool = True,
+def train_model(run_dir: Path, manifests: list[Path], config: TrainConfig,
                 weights: list[float] | None = None) -> dict:
-    """rmd-train's Trainer on `manifests` (mixed by `weights`, default equal); resumes a finished or cut run."""
-    from rmd_tf.train.config import TrainConfig
+    """rmd-train's Trainer with `config` on `manifests` (mixed by `weights`, default equal) in `run_dir`.
+
+    Resumes a cut run; a finished run returns its earlier summary.
+
+    Returns:
+        The trainer's result, with "seconds" of training over every call.
+    """
     from rmd_tf.train.trainer import Trainer
 
-    config = TrainConfig(
-        manifests=[str(m) for m in manifests],
-        manifest_weights=list(weights or [1.0] * len(manifests)),
-        model_dir=str(run_dir),
-        height=options.height, width=options.width, batch_size=options.batch_size,
-        max_steps=options.max_steps, max_minutes=options.minutes, learning_rate=options.learning_rate,
-        encoder_weights=options.encoder_weights, precision=options.precision, seed=options.seed,
-        scale_transform=scale_transform, checkpoint_every_steps=100, summary_every_steps=5,
-        image_summary_every_steps=200, bn_recalibration_batches=options.bn_recalibration_batches,
-    )
+    config = config_flags.override(config, manifests=[str(m) for m in manifests], model_dir=str(run_dir),
+                                   manifest_weights=list(weights or [1.0] * len(manifests)))
     summary_path = run_dir / TRAINING_SUMMARY
     start = time.monotonic()
     trainer = Trainer(config)
@@ -127,7 +128,7 @@ def train_model(run_dir: Path, manifests: list[Path], options: TrainingOptions, 
 def loss_history(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     """(steps, total loss) from the run's TensorBoard scalars, sorted by step (last write wins)."""
     values = {}
-    for events in sorted((run_dir / "train").glob("events.out.tfevents.*")):
+    for events in sorted(RunDir(run_dir).summaries.glob("events.out.tfevents.*")):
         for event in tf.compat.v1.train.summary_iterator(str(events)):
             for value in event.summary.value:
                 if value.tag == "loss/loss":
@@ -142,15 +143,15 @@ def export_model(run_dir: Path, export_dir: Path) -> Path:
     from rmd_tf.train.restore import load_trained_model
 
     model, config = load_trained_model(run_dir)
-    checkpoint = tf.train.latest_checkpoint(str(run_dir / "checkpoints"))
+    checkpoint = RunDir(run_dir).latest_checkpoint()
     path = export_dir / f"step_{checkpoint.rsplit('-', 1)[-1]}"
     if not (path / "saved_model.pb").is_file():
-        export_saved_model(model, path, config.height, config.width,
-                           {"model_dir": str(run_dir), "scale_transform": config.scale_transform})
+        export_saved_model(model, path, config.data.pipeline.height, config.data.pipeline.width,
+                           {"model_dir": str(run_dir), "scale_transform": config.loss.scale_transform})
     return path
 
 
-def untrained_module(options: TrainingOptions):
+def untrained_module(config: TrainConfig):
     """The same network before training (same seed and encoder weights), served like an export."""
     import keras
 
@@ -158,10 +159,11 @@ def untrained_module(options: TrainingOptions):
     from rmd_tf.model import build_relative_depthnet
     from rmd_tf.train.components import encoder_weights
 
-    keras.utils.set_random_seed(options.seed)
-    model = build_relative_depthnet((options.height, options.width),
-                                    encoder_weights=encoder_weights(options.encoder_weights))
-    return DepthExport(model, options.height, options.width)
+    pipeline = config.data.pipeline
+    keras.utils.set_random_seed(pipeline.seed)
+    model = build_relative_depthnet((pipeline.height, pipeline.width),
+                                    encoder_weights=encoder_weights(config.runtime.encoder_weights))
+    return DepthExport(model, pipeline.height, pipeline.width)
 
 
 def test_benchmarks(root: Path, size: DataSize, seed: int) -> dict:
@@ -201,7 +203,7 @@ def _metrics_rows(label: str, results: list[BenchmarkResult]) -> list[str]:
 
 
 def report(root: Path, timings: dict, data: dict, preprocessing: dict, training: dict, export: Path,
-           trained: list[BenchmarkResult], untrained: list[BenchmarkResult], options: TrainingOptions) -> str:
+           trained: list[BenchmarkResult], untrained: list[BenchmarkResult], config: TrainConfig) -> str:
     lines = [
         "# rmd-demo report", "",
         f"Workspace `{root}`, written {time.strftime('%Y-%m-%d %H:%M')}. Every number below comes from this run.",
@@ -230,10 +232,12 @@ def report(root: Path, timings: dict, data: dict, preprocessing: dict, training:
         lines.append("  COLMAP's units are arbitrary; within a scene μ / median rendered depth should be constant. "
                      "Its coefficient of variation per scene: "
                      + ", ".join(f"{scene} {cv:.3f}" for scene, cv in spreads.items()) + ".")
+    pipeline, runtime = config.data.pipeline, config.runtime
     lines += [
         "", "## Training (`runs/demo`)", "",
-        (f"- {training['step']} steps at {options.width}×{options.height}, {options.batch_size} pairs per step, "
-        f"lr {options.learning_rate:g}, encoder weights `{options.encoder_weights}`, precision `{options.precision}`, "
+        (f"- {training['step']} steps at {pipeline.width}×{pipeline.height}, {pipeline.batch_size} pairs per step, "
+        f"lr {config.optimizer.learning_rate:g}, encoder weights `{runtime.encoder_weights}`, "
+        f"precision `{runtime.precision}`, "
         f"scale transform on; stopped by {'the time limit' if training.get('time_limit_reached') else 'max_steps'}"
         f" after {training['seconds']:.0f} s."),
         (f"- final loss {training.get('loss', float('nan')):.4f}; {training['nonfinite_steps']} non-finite steps "
@@ -263,9 +267,7 @@ def main(argv) -> int:
     root.mkdir(parents=True, exist_ok=True)
     size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
                     FLAGS.render_height, FLAGS.render_width)
-    options = TrainingOptions(FLAGS.height, FLAGS.width, FLAGS.batch_size, FLAGS.max_steps, FLAGS.minutes,
-                              FLAGS.learning_rate, FLAGS.encoder_weights, FLAGS.precision, FLAGS.seed,
-                              FLAGS.bn_recalibration_batches)
+    config = training_config()
     timings, clock = {}, time.monotonic()
 
     def lap(stage: str):
@@ -282,9 +284,10 @@ def main(argv) -> int:
     manifests = preprocess(root, data["video"])
     preprocessing = preprocessing_summary(root)
     lap("preprocess (rmd-kitti, rmd-sfm)")
-    print(f"[rmd-demo] training for at most {options.minutes:g} min / {options.max_steps} steps", flush=True)
+    schedule = config.schedule
+    print(f"[rmd-demo] training for at most {schedule.max_minutes:g} min / {schedule.max_steps} steps", flush=True)
     run_dir = root / "runs" / "demo"
-    training = train_model(run_dir, [manifests["stereo"], manifests["video"]], options)
+    training = train_model(run_dir, [manifests["stereo"], manifests["video"]], config)
     if training.get("stopped"):
         print(f"[rmd-demo] training was stopped (SIGTERM) at step {training['step']}; its checkpoint is "
               "saved: rerun the same command to continue", flush=True)
@@ -293,7 +296,7 @@ def main(argv) -> int:
     export = export_model(run_dir, root / "exports" / "demo")
     lap("export")
     module = tf.saved_model.load(str(export))
-    untrained = untrained_module(options)
+    untrained = untrained_module(config)
     trained_results = evaluate_all(benchmarks, module, root / "results" / "trained")
     untrained_results = evaluate_all(benchmarks, untrained, root / "results" / "untrained")
     summary = {
@@ -309,7 +312,7 @@ def main(argv) -> int:
     figures.loss_curve(root / "figures" / "loss.png", *loss_history(run_dir))
     lap("figures")
     write_text_atomic(root / "report.md", report(root, timings, data, preprocessing, training, export,
-                                                 trained_results, untrained_results, options))
+                                                 trained_results, untrained_results, config))
     print(f"[rmd-demo] report:      {root / 'report.md'}")
     print(f"[rmd-demo] figures:     {root / 'figures'}")
     print(f"[rmd-demo] SavedModel:  {export}")

@@ -9,7 +9,7 @@
     manifests/stereo/                rmd-kitti on the stereo rigs: calibrated triangulation -> μ
     manifests/video/                 rmd-sfm on the sequences: COLMAP (global mapper) -> poses, μ
 
-The raw data are rendered by `rmd_tf.data.synthetic` (indoor rooms ≈ 1-10 m, streets ≈ 2-150 m,
+The raw data are rendered by `rmd_tf.synthetic` (indoor rooms ≈ 1-10 m, streets ≈ 2-150 m,
 textures from scikit-image photographs); the preprocessing runs the same command-line jobs a
 user runs on KITTI and on their own videos. Each step is skipped when its output is complete,
 so a rerun continues where an interrupted one stopped.
@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from absl import logging
 
-from rmd_tf.data import synthetic
+from rmd_tf import synthetic
 from rmd_tf.errors import RmdError
 from rmd_tf.fileio import write_text_atomic
 

@@ -46,6 +46,7 @@ from rmd_tf.evaluation.evaluate import (
 )
 from rmd_tf.evaluation.tables import report_markdown
 from rmd_tf.fileio import write_text_atomic
+from rmd_tf.run_dir import RunDir
 
 FLAGS = flags.FLAGS
 PROGRESS_EVERY_S = 10.0
@@ -144,14 +145,14 @@ def training_set_label(model: Path) -> str:
     """'+'-joined datasets of the run's manifests, from flags.json (found through an export's metadata)."""
     from rmd_tf.export.saved_model import METADATA_FILE
 
-    run = model
+    run = RunDir(model)
     if (model / METADATA_FILE).is_file():
-        run = Path(json.loads((model / METADATA_FILE).read_text(encoding="utf-8")).get("model_dir", ""))
+        run = RunDir(json.loads((model / METADATA_FILE).read_text(encoding="utf-8")).get("model_dir", ""))
     try:
-        manifests = json.loads((run / "flags.json").read_text(encoding="utf-8")).get("manifests", [])
+        manifests = run.read_settings().get("manifests", [])
         names = []
         for manifest in manifests:
-            path = Path(manifest) if Path(manifest).is_absolute() else run / manifest
+            path = Path(manifest) if Path(manifest).is_absolute() else run.path / manifest
             if not path.is_file():
                 path = Path(manifest)
             names.append(json.loads(path.read_text(encoding="utf-8")).get("dataset", path.parent.name))

@@ -35,8 +35,9 @@ def main(argv) -> int:
     if Path(FLAGS.output_dir).exists():  # checked again when writing; here before the slow model load
         raise InputError(f"export folder {FLAGS.output_dir} exists already; choose a new one or remove it")
     model, config = load_trained_model(FLAGS.model_dir, FLAGS.checkpoint or None)
-    metadata = {"model_dir": str(FLAGS.model_dir), "scale_transform": config.scale_transform}
-    path = export_saved_model(model, FLAGS.output_dir, config.height, config.width, metadata)
+    metadata = {"model_dir": str(FLAGS.model_dir), "scale_transform": config.loss.scale_transform}
+    pipeline = config.data.pipeline
+    path = export_saved_model(model, FLAGS.output_dir, pipeline.height, pipeline.width, metadata)
     logging.info("SavedModel written to %s", path)
     print(path)
     return 0

@@ -28,7 +28,7 @@ import tensorflow as tf
 
 from rmd_tf.errors import InputError
 from rmd_tf.model import check_input_size
-from rmd_tf.model.scale import RELATIVE_DEPTH_LIMIT
+from rmd_tf.model.scale import scale_transform
 
 METADATA_FILE = "rmd_tf_export.json"
 
@@ -57,20 +57,28 @@ class DepthExport(tf.Module):
         self.height = height
         self.width = width
 
-    def _relative(self, images: tf.Tensor) -> tf.Tensor:
+    def _log_relative(self, images: tf.Tensor) -> tf.Tensor:
+        """D_rel [B, H, W, 1] at the size of `images`: resized in log space, before the exp."""
         size = tf.shape(images)[1:3]
         resized = tf.image.resize(images, [self.height, self.width], antialias=True)
         relative = tf.cast(self.model(resized, training=False)[0], tf.float32)
-        relative = tf.image.resize(relative, size)  # resized in log space, then exp
-        return tf.exp(tf.clip_by_value(relative, -RELATIVE_DEPTH_LIMIT, RELATIVE_DEPTH_LIMIT))
+        return tf.image.resize(relative, size)
+
+    def _depths(self, images: tf.Tensor, median_depth: tf.Tensor | None = None) -> dict:
+        """exp(D_rel), and with μ the real depth μ · exp(D_rel) (`rmd_tf.model.scale`)."""
+        log_relative = self._log_relative(images)
+        depths = {"relative_depth": scale_transform(log_relative, enabled=False)}
+        if median_depth is not None:
+            depths["depth"] = scale_transform(log_relative, median_depth)
+        return depths
 
     @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.float32, name="images")])
     def serve_float(self, images):
-        return {"relative_depth": self._relative(images)}
+        return self._depths(images)
 
     @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="images")])
     def serve_uint8(self, images):
-        return {"relative_depth": self._relative(tf.cast(images, tf.float32) / 255.0)}
+        return self._depths(tf.cast(images, tf.float32) / 255.0)
 
     @tf.function(
         input_signature=[
@@ -79,8 +87,7 @@ class DepthExport(tf.Module):
         ]
     )
     def with_median_depth(self, images, median_depth):
-        relative = self._relative(images)
-        return {"relative_depth": relative, "depth": relative * median_depth[:, None, None, None]}
+        return self._depths(images, median_depth)
 
     @tf.function(
         input_signature=[
@@ -91,12 +98,7 @@ class DepthExport(tf.Module):
     def with_sparse_depth(self, images, sparse_depth):
         batch = tf.shape(sparse_depth)[0]
         median = median_of_positive(tf.reshape(sparse_depth, [batch, -1]))
-        relative = self._relative(images)
-        return {
-            "relative_depth": relative,
-            "depth": relative * median[:, None, None, None],
-            "median_depth": median,
-        }
+        return {**self._depths(images, median), "median_depth": median}
 
 
 def export_saved_model(

@@ -10,10 +10,10 @@ import tensorflow as tf
 from absl import logging
 
 from rmd_tf.data.manifest import read_manifest
-from rmd_tf.data.pipeline import PipelineConfig, make_dataset
+from rmd_tf.data.pipeline import make_dataset
 from rmd_tf.errors import InputError
 from rmd_tf.model import build_relative_depthnet, synchronize_batch_norm
-from rmd_tf.train.config import TrainConfig
+from rmd_tf.train.config import DataConfig, OptimizerConfig, RuntimeConfig, TrainConfig
 from rmd_tf.train.schedule import paper_learning_rate
 
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -45,7 +45,7 @@ def split_cpu(count: int) -> None:
         tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * count)
 
 
-def make_strategy(config: TrainConfig) -> tf.distribute.Strategy:
+def make_strategy(config: RuntimeConfig) -> tf.distribute.Strategy:
     """The tf.distribute strategy named by --strategy."""
     if config.strategy == "default":
         return tf.distribute.get_strategy()
@@ -70,10 +70,11 @@ def encoder_weights(value: str) -> str | None:
 
 def build_model(config: TrainConfig, strategy: tf.distribute.Strategy) -> keras.Model:
     """Relative DepthNet in the strategy's scope (batch norm synchronised across replicas)."""
-    weights = encoder_weights(config.encoder_weights)
+    weights = encoder_weights(config.runtime.encoder_weights)
+    size = (config.data.pipeline.height, config.data.pipeline.width)
     with strategy.scope():
         try:
-            model = build_relative_depthnet((config.height, config.width), weights)
+            model = build_relative_depthnet(size, weights)
         except (OSError, ValueError) as error:
             if weights != "imagenet":
                 raise
@@ -88,7 +89,7 @@ def build_model(config: TrainConfig, strategy: tf.distribute.Strategy) -> keras.
 
 
 def build_optimizer(
-    config: TrainConfig, max_steps: int, precision: str, strategy: tf.distribute.Strategy
+    config: OptimizerConfig, max_steps: int, precision: str, strategy: tf.distribute.Strategy
 ) -> keras.optimizers.Optimizer:
     """Adam with the paper's polynomial decay; wrapped for loss scaling under mixed_float16."""
     with strategy.scope():
@@ -103,7 +104,7 @@ def build_optimizer(
     return optimizer
 
 
-def views_per_scene(config: TrainConfig) -> list[int | None]:
+def views_per_scene(config: DataConfig) -> list[int | None]:
     """Per manifest: --views_per_scene for the moving-camera data sets, None (every pair) otherwise."""
     chosen = []
     for path in config.manifests:
@@ -112,7 +113,7 @@ def views_per_scene(config: TrainConfig) -> list[int | None]:
     return chosen
 
 
-def pairs_per_epoch(config: TrainConfig) -> int:
+def pairs_per_epoch(config: DataConfig) -> int:
     """Pairs in one epoch: every pair of each manifest, or views_per_scene per scene."""
     total = 0
     for path, views in zip(config.manifests, views_per_scene(config)):
@@ -123,28 +124,22 @@ def pairs_per_epoch(config: TrainConfig) -> int:
 
 def total_steps(config: TrainConfig) -> int:
     """--max_steps, or --epochs worth of batches."""
-    if config.max_steps > 0:
-        return config.max_steps
-    return config.epochs * max(1, math.ceil(pairs_per_epoch(config) / config.batch_size))
+    schedule = config.schedule
+    if schedule.max_steps > 0:
+        return schedule.max_steps
+    return schedule.epochs * max(1, math.ceil(pairs_per_epoch(config.data) / config.data.pipeline.batch_size))
 
 
-def build_dataset(config: TrainConfig, skip_pairs: int) -> tf.data.Dataset:
+def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:
     """The mixed, augmented pair batches, starting `skip_pairs` into the stream."""
     for path in config.manifests:
         if not os.path.isfile(path):
             raise InputError(f"manifest {path} does not exist")
-    pipeline = PipelineConfig(
-        height=config.height,
-        width=config.width,
-        batch_size=config.batch_size,
-        augment=config.augment,
-        seed=config.seed,
-    )
     logging.info("data: %s, weights %s", config.manifests, config.manifest_weights or "equal")
     return make_dataset(
         config.manifests,
         config.manifest_weights or None,
-        pipeline,
+        config.pipeline,
         skip_bad_records=config.skip_bad_records,
         views_per_scene=views_per_scene(config),
         skip_pairs=skip_pairs,

@@ -30,7 +30,7 @@ def main(argv) -> int:
     if len(argv) > 1:
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     config = train_config.from_flags()
-    split_cpu(config.logical_cpu_devices)
+    split_cpu(config.runtime.logical_cpu_devices)
     from rmd_tf.train.trainer import Trainer, TrainingError  # noqa: PLC0415  (after the devices are set up)
 
     try:

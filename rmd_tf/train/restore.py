@@ -9,26 +9,26 @@ import tensorflow as tf
 
 from rmd_tf.errors import FormatError
 from rmd_tf.model import build_relative_depthnet
-from rmd_tf.train.config import TrainConfig
-from rmd_tf.train.trainer import FLAGS_FILE
+from rmd_tf.run_dir import RunDir
+from rmd_tf.train.config import TrainConfig, read_run_config
 
 
 def load_trained_model(model_dir: str | Path, checkpoint: str | None = None) -> tuple[keras.Model, TrainConfig]:
     """Relative DepthNet with the weights of a run's latest (or the given) checkpoint.
 
+    Returns:
+        The float32 model and the run's settings.
+
     Raises:
         FormatError: naming the folder when it is not a training run or has no checkpoint.
     """
-    model_dir = Path(model_dir)
-    flags_path = model_dir / FLAGS_FILE
-    if not flags_path.is_file():
-        raise FormatError(f"{model_dir}: not a training run folder (no {FLAGS_FILE})")
-    config = TrainConfig.from_json_file(flags_path)
-    path = checkpoint or tf.train.latest_checkpoint(str(model_dir / "checkpoints"))
+    run = RunDir(model_dir)
+    config = read_run_config(run)
+    path = checkpoint or run.latest_checkpoint()
     if not path:
         raise FormatError(f"{model_dir}: the run has no checkpoint yet")
     keras.mixed_precision.set_global_policy("float32")
-    model = build_relative_depthnet((config.height, config.width))
+    model = build_relative_depthnet((config.data.pipeline.height, config.data.pipeline.width))
     try:
         tf.train.Checkpoint(model=model).restore(path).expect_partial().assert_existing_objects_matched()
     except (tf.errors.OpError, AssertionError, ValueError) as error:

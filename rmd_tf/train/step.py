@@ -26,22 +26,35 @@ def check_batch(batch: dict) -> None:
         raise KeyError(f"batch is missing {missing}; a batch needs {list(REQUIRED_KEYS)}")
 
 
-def predict_relative_depths(model: keras.Model, batch: dict, training: bool):
-    """Runs both views through the network in one call (shared weights, shared BN batch).
+def network_input(batch: dict) -> tf.Tensor:
+    """Both views as one network batch [2B, H, W, 3]: view 1, then view 2 (jittered when given).
+
+    One call for both views shares the weights and the batch-norm batch.
+    """
+    first = batch.get("network_image1", batch["image1"])
+    second = batch.get("network_image2", batch["image2"])
+    return tf.concat([first, second], 0)
+
+
+def split_views(outputs, batch: dict) -> tuple[list, list]:
+    """The network's outputs for `network_input(batch)`, split into view 1's and view 2's.
 
     Returns:
         Two lists of relative depths [B, H/s, W/s, 1], s = 1, 2, 4, 8: view 1, view 2.
     """
-    first = batch.get("network_image1", batch["image1"])
-    second = batch.get("network_image2", batch["image2"])
-    size = tf.shape(first)[0]
-    outputs = model(tf.concat([first, second], 0), training=training)
+    size = tf.shape(batch["image1"])[0]
     return [o[:size] for o in outputs], [o[size:] for o in outputs]
 
 
-def compute_loss(model: keras.Model, batch: dict, config: LossConfig, training: bool) -> LossOutput:
-    """The network's relative depths and the full loss of `batch`."""
-    relative1, relative2 = predict_relative_depths(model, batch, training)
+def loss_from_outputs(batch: dict, outputs, config: LossConfig) -> LossOutput:
+    """The full loss of `batch` given the network's outputs for `network_input(batch)`.
+
+    Args:
+        batch: a batch (the module docstring).
+        outputs: D_rel of both views per scale, [2B, H/s, W/s, 1] for s = 1, 2, 4, 8.
+        config: loss weights and options.
+    """
+    relative1, relative2 = split_views(outputs, batch)
     return total_loss(
         batch["image1"],
         batch["image2"],
@@ -54,6 +67,11 @@ def compute_loss(model: keras.Model, batch: dict, config: LossConfig, training: 
         batch["median_depth2"],
         config,
     )
+
+
+def compute_loss(model: keras.Model, batch: dict, config: LossConfig, training: bool) -> LossOutput:
+    """The network's relative depths and the full loss of `batch`."""
+    return loss_from_outputs(batch, model(network_input(batch), training=training), config)
 
 
 def batch_is_valid(batch: dict) -> tf.Tensor:
@@ -140,13 +158,7 @@ class TrainStep:
         """The reduced loss, its terms, and its gradient with respect to the network's outputs."""
         with tf.GradientTape() as tape:
             tape.watch(outputs)
-            size = tf.shape(batch["image1"])[0]
-            result = total_loss(
-                batch["image1"], batch["image2"],
-                [o[:size] for o in outputs], [o[size:] for o in outputs],
-                batch["K1"], batch["K2"], batch["T_2_from_1"],
-                batch["median_depth1"], batch["median_depth2"], self.config,
-            )
+            result = loss_from_outputs(batch, outputs, self.config)
             loss = self._reduce(result.total)
         logs = {name: self._reduce(value) for name, value in result.terms.items()}
         return loss, logs, tape.gradient(loss, outputs)
@@ -155,10 +167,8 @@ class TrainStep:
         # Two stages, so that the loss can be compiled apart from the network: the network's
         # forward pass, the loss and its gradient with respect to the outputs, then the
         # network's backward pass from those output gradients (the chain rule, split in two).
-        first = batch.get("network_image1", batch["image1"])
-        second = batch.get("network_image2", batch["image2"])
         with tf.GradientTape() as tape:
-            outputs = self.model(tf.concat([first, second], 0), training=True)
+            outputs = self.model(network_input(batch), training=True)
         loss, logs, output_gradients = self._loss_and_output_gradients(batch, list(outputs))
         # Loss scaling (mixed_float16) scales the loss, so the gradients, by the same factor.
         scale = self.optimizer.scale_loss(tf.constant(1.0))

@@ -1,6 +1,6 @@
 """The training loop: resumable checkpoints, summaries, progress, non-finite steps, SIGTERM.
 
-State kept in <model_dir>:
+State kept in the run folder (`rmd_tf.run_dir.RunDir`):
     flags.json       the settings of the run (a changed setting on resume is reported)
     checkpoints/     tf.train.CheckpointManager: model, optimizer (step, Adam moments),
                      batches_seen (data position), nonfinite_steps
@@ -13,24 +13,22 @@ pairs an uninterrupted run would have seen.
 
 from __future__ import annotations
 
-import dataclasses
 import signal
 import time
-from pathlib import Path
 
 import keras
 import numpy as np
 import tensorflow as tf
 from absl import logging
 
+from rmd_tf.config_flags import override, to_flat_dict
 from rmd_tf.errors import RmdError
-from rmd_tf.fileio import write_text_atomic
+from rmd_tf.losses import TERMS
+from rmd_tf.run_dir import RunDir
 from rmd_tf.train import components
 from rmd_tf.train.batch_norm import recalibrate_batch_norm
-from rmd_tf.train.config import TrainConfig, differences
-from rmd_tf.train.step import TrainStep, compute_loss, predict_relative_depths
-
-FLAGS_FILE = "flags.json"
+from rmd_tf.train.config import TrainConfig, differences, read_run_config, write_run_config
+from rmd_tf.train.step import TrainStep, loss_from_outputs, network_input, split_views
 
 
 class TrainingError(RmdError):
@@ -52,43 +50,44 @@ class Trainer:
     """Builds everything a run needs from a TrainConfig and runs it to max_steps."""
 
     def __init__(self, config: TrainConfig):
-        if not config.manifests:
+        if not config.data.manifests:
             raise RmdError("no --manifests given")
-        if not config.model_dir:
+        if not config.run.model_dir:
             raise RmdError("no --model_dir given")
         self.config = config
-        self.model_dir = Path(config.model_dir)
+        self.run_dir = RunDir(config.run.model_dir)
         self.stop_requested = False
         self.time_limit_reached = False
 
     # ---------------------------------------------------------------- setup
     def _check_flags(self) -> None:
-        self.model_dir.mkdir(parents=True, exist_ok=True)
-        path = self.model_dir / FLAGS_FILE
-        if path.exists():
-            for key, (saved, now) in differences(TrainConfig.from_json_file(path), self.config).items():
-                logging.warning("setting %s changed since this run started: was %r, now %r", key, saved, now)
-        write_text_atomic(path, self.config.to_json())
+        current = to_flat_dict(self.config)
+        if self.run_dir.is_run():
+            saved = to_flat_dict(read_run_config(self.run_dir))
+            for key, (was, now) in differences(saved, current).items():
+                logging.warning("setting %s changed since this run started: was %r, now %r", key, was, now)
+        write_run_config(self.run_dir, self.config)
 
     def _build(self) -> None:
-        config = self.config
-        self.precision = components.choose_precision(config.precision)
+        config, runtime, run = self.config, self.config.runtime, self.config.run
+        pipeline = config.data.pipeline
+        self.precision = components.choose_precision(runtime.precision)
         keras.mixed_precision.set_global_policy(self.precision)
-        keras.utils.set_random_seed(config.seed)
-        self.strategy = components.make_strategy(config)
+        keras.utils.set_random_seed(pipeline.seed)
+        self.strategy = components.make_strategy(runtime)
         self.max_steps = components.total_steps(config)
         self.model = components.build_model(config, self.strategy)
-        self.optimizer = components.build_optimizer(config, self.max_steps, self.precision, self.strategy)
+        self.optimizer = components.build_optimizer(config.optimizer, self.max_steps, self.precision, self.strategy)
         with self.strategy.scope():
             self.batches_seen = tf.Variable(0, dtype=tf.int64, trainable=False, name="batches_seen")
             self.nonfinite_steps = tf.Variable(0, dtype=tf.int64, trainable=False, name="nonfinite_steps")
         self.step_fn = TrainStep(
             self.model,
             self.optimizer,
-            config.loss_config(),
-            global_batch_size=config.batch_size,
-            jit_compile=config.jit_compile,
-            loss_jit_compile=config.loss_jit_compile,
+            config.loss,
+            global_batch_size=pipeline.batch_size,
+            jit_compile=runtime.jit_compile,
+            loss_jit_compile=runtime.loss_jit_compile,
             strategy=self.strategy,
         )
         checkpoint = tf.train.Checkpoint(
@@ -98,25 +97,25 @@ class Trainer:
             nonfinite_steps=self.nonfinite_steps,
         )
         self.manager = tf.train.CheckpointManager(
-            checkpoint, str(self.model_dir / "checkpoints"), max_to_keep=config.keep_checkpoints
+            checkpoint, str(self.run_dir.checkpoints), max_to_keep=run.keep_checkpoints
         )
         self.resumed_from = self.manager.latest_checkpoint
         if self.resumed_from:
             checkpoint.restore(self.resumed_from).assert_existing_objects_matched()
             logging.info("resumed from %s at step %d", self.resumed_from, self.step)
         self.start_step = self.step
-        dataset = components.build_dataset(config, int(self.batches_seen.numpy()) * config.batch_size)
+        dataset = components.build_dataset(config.data, int(self.batches_seen.numpy()) * pipeline.batch_size)
         self.dataset = self.strategy.experimental_distribute_dataset(dataset)
-        self.writer = tf.summary.create_file_writer(str(self.model_dir / "train"))
+        self.writer = tf.summary.create_file_writer(str(self.run_dir.summaries))
         logging.info(
             "precision %s, strategy %s (%d replica(s)), %d steps of %d pairs at %dx%d",
             self.precision,
-            config.strategy,
+            runtime.strategy,
             self.strategy.num_replicas_in_sync,
             self.max_steps,
-            config.batch_size,
-            config.height,
-            config.width,
+            pipeline.batch_size,
+            pipeline.height,
+            pipeline.width,
         )
 
     @property
@@ -138,19 +137,21 @@ class Trainer:
 
     # -------------------------------------------------------------- summaries
     def _scalars(self, logs: dict, steps_per_second: float) -> None:
+        batch_size = self.config.data.pipeline.batch_size
         with self.writer.as_default(step=self.step):
-            for name, value in logs.items():
+            for name, value in logs.items():  # "loss", every term of `TERMS` and each per scale
                 if name != "finite":
                     tf.summary.scalar(f"loss/{name}", value)
             tf.summary.scalar("learning_rate", self.optimizer.learning_rate)
             tf.summary.scalar("speed/steps_per_second", steps_per_second)
-            tf.summary.scalar("speed/images_per_second", steps_per_second * 2 * self.config.batch_size)
+            tf.summary.scalar("speed/images_per_second", steps_per_second * 2 * batch_size)
             tf.summary.scalar("nonfinite_steps", self.nonfinite_steps)
 
     def _images(self, batch) -> None:
         local = self.strategy.experimental_local_results(batch)[0]
-        relative, _ = predict_relative_depths(self.model, local, training=False)
-        result = compute_loss(self.model, local, self.config.loss_config(), training=False)
+        outputs = self.model(network_input(local), training=False)
+        relative, _ = split_views(outputs, local)
+        result = loss_from_outputs(local, outputs, self.config.loss)
         with self.writer.as_default(step=self.step):
             tf.summary.image("input", local["image1"], max_outputs=2)
             tf.summary.image("relative_depth", _normalise(tf.cast(relative[0], tf.float32)), max_outputs=2)
@@ -172,17 +173,19 @@ class Trainer:
 
     def _recalibrate_batch_norm(self) -> None:
         """Batch-norm statistics for the final weights (`rmd_tf.train.batch_norm`), on un-augmented data."""
-        config = dataclasses.replace(self.config, augment=False)
-        dataset = self.strategy.experimental_distribute_dataset(components.build_dataset(config, 0))
+        data = override(self.config.data, augment=False)
+        dataset = self.strategy.experimental_distribute_dataset(components.build_dataset(data, 0))
         start = time.monotonic()
-        used = recalibrate_batch_norm(self.model, self.strategy, iter(dataset), config.bn_recalibration_batches)
+        batches = self.config.run.bn_recalibration_batches
+        used = recalibrate_batch_norm(self.model, self.strategy, iter(dataset), batches)
         logging.info("batch-norm statistics recomputed over %d batches in %.0f s", used, time.monotonic() - start)
 
     def _remaining_seconds(self, step: int, rate: float, elapsed: float) -> float:
         """Seconds to max_steps at the current rate, or to the time limit when that comes first."""
         remaining = (self.max_steps - step) / max(rate, 1e-9)
-        if self.config.max_minutes:
-            remaining = min(remaining, max(60.0 * self.config.max_minutes - elapsed, 0.0))
+        max_minutes = self.config.schedule.max_minutes
+        if max_minutes:
+            remaining = min(remaining, max(60.0 * max_minutes - elapsed, 0.0))
         return remaining
 
     def _next_batch(self, iterator):
@@ -198,8 +201,21 @@ class Trainer:
                 f"Checkpoint: {saved}; rerun the same command to resume once it is fixed."
             ) from error
 
+    def _progress(self, logs: dict, step: int, rate: float, elapsed: float) -> None:
+        """The console line: step, total loss, each term of `TERMS`, speed and ETA."""
+        terms = " ".join(f"{name} {float(logs[name]):.4f}" for name in TERMS)
+        logging.info(
+            "step %d/%d  loss %.4f  (%s)  %.2f img/s  ETA %s",
+            step,
+            self.max_steps,
+            float(logs["loss"]),
+            terms,
+            rate * 2 * self.config.data.pipeline.batch_size,
+            _duration(self._remaining_seconds(step, rate, elapsed)),
+        )
+
     def _loop(self) -> dict:
-        config = self.config
+        run, max_minutes = self.config.run, self.config.schedule.max_minutes
         consecutive_bad, logs = 0, {}
         start_step, start = self.step, time.monotonic()
         last_log = start
@@ -216,7 +232,7 @@ class Trainer:
                     consecutive_bad,
                     int(self.nonfinite_steps.numpy()),
                 )
-                if consecutive_bad >= config.max_consecutive_nonfinite:
+                if consecutive_bad >= run.max_consecutive_nonfinite:
                     raise TrainingError(
                         f"{consecutive_bad} consecutive skipped steps (bad batch or non-finite loss) at "
                         f"step {self.step}: check the "
@@ -227,30 +243,19 @@ class Trainer:
             consecutive_bad = 0
             step, now = self.step, time.monotonic()
             rate = (step - start_step) / max(now - start, 1e-9)
-            if step % config.summary_every_steps == 0:
+            if step % run.summary_every_steps == 0:
                 self._scalars(logs, rate)
-            if step % config.image_summary_every_steps == 0:
+            if step % run.image_summary_every_steps == 0:
                 self._images(batch)
-            if step % config.checkpoint_every_steps == 0:
+            if step % run.checkpoint_every_steps == 0:
                 self.save()
-            if config.max_minutes and now - start >= 60.0 * config.max_minutes and step < self.max_steps:
-                logging.info("time limit of %g min reached at step %d", config.max_minutes, step)
+            if max_minutes and now - start >= 60.0 * max_minutes and step < self.max_steps:
+                logging.info("time limit of %g min reached at step %d", max_minutes, step)
                 self.time_limit_reached = True
-            if now - last_log >= config.log_every_seconds or step == self.max_steps:
+            if now - last_log >= run.log_every_seconds or step == self.max_steps:
                 last_log = now
-                logging.info(
-                    "step %d/%d  loss %.4f  (ph %.4f ssim %.4f sm %.4f gc %.4f)  %.2f img/s  ETA %s",
-                    step,
-                    self.max_steps,
-                    float(logs["loss"]),
-                    float(logs["photometric"]),
-                    float(logs["ssim"]),
-                    float(logs["smoothness"]),
-                    float(logs["geometric"]),
-                    rate * 2 * config.batch_size,
-                    _duration(self._remaining_seconds(step, rate, now - start)),
-                )
-        if not self.stop_requested and config.bn_recalibration_batches > 0:
+                self._progress(logs, step, rate, now - start)
+        if not self.stop_requested and run.bn_recalibration_batches > 0:
             self._recalibrate_batch_norm()
         saved = self.save()
         logging.info("%s at step %d: %s", "stopped" if self.stop_requested else "finished", self.step, saved)

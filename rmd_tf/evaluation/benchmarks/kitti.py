@@ -1,19 +1,9 @@
 """KITTI raw, Eigen test split (697 images), ground truth projected from the Velodyne scans.
 
-Layout under `data_dir` (KITTI raw as distributed):
-
-    <date>/calib_cam_to_cam.txt, <date>/calib_velo_to_cam.txt
-    <date>/<drive>/image_02/data/<frame:010d>.png   left camera (.jpg accepted, .png preferred)
-    <date>/<drive>/image_03/data/<frame:010d>.png   right camera
-    <date>/<drive>/velodyne_points/data/<frame:010d>.bin   float32 (x, y, z, reflectance) per point
-
-The split file is the user's (rmd_tf does not ship the list); one image per line, either form:
-
-    2011_09_26/2011_09_26_drive_0002_sync 0000000069 l          Monodepth2 (side l or r, optional)
-    2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000069.png [<right image path>]
-                                                                Eigen / Monodepth v1 (first path used)
-
-Side `r`, or a first path in image_03, selects the right camera: image_03 and P_rect_03
+`data_dir` is the KITTI raw root as distributed; its layout, the two accepted split-file forms
+and the calibration files are described (and read) in `rmd_tf.devkits.kitti` and
+`rmd_tf.devkits.kitti_calibration`. The split file is the user's (rmd_tf does not ship the
+list). Side `r`, or a first path in image_03, selects the right camera: image_03 and P_rect_03
 (Monodepth2's evaluation projects every line into camera 2; the standard list is all `l`).
 Sample names are `<drive>/image_0<k>/<frame:010d>`, in the split's line order.
 
@@ -42,20 +32,19 @@ median-scales each prediction and clamps it to [1e-3, 80].
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import os
-import re
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from preprocess.calibration import (
-    _kitti_array,
-    kitti_stereo_calibration,
-    read_kitti_calib,
-    read_kitti_velo_to_cam,
+from rmd_tf.devkits.kitti import SplitEntry, find_image, read_split, read_velodyne_points, velodyne_scan_path
+from rmd_tf.devkits.kitti_calibration import (
+    CAM_TO_CAM,
+    VELO_TO_CAM,
+    CameraCalibration,
+    read_camera_calibration,
 )
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.evaluation.benchmarks.base import (
@@ -65,58 +54,16 @@ from rmd_tf.evaluation.benchmarks.base import (
     read_image_uint8,
     require_file,
 )
-from rmd_tf.fileio import read_text_lines, write_bytes_atomic
+from rmd_tf.fileio import write_bytes_atomic
 
 PROTOCOL = Protocol(min_depth=1e-3, max_depth=80.0, median_scaling=True, resize="bilinear")
 DEPTH_KINDS = ("velodyne_x", "camera_z")
 #: looked for in data_dir, in this order, when no split file is given.
 DEFAULT_SPLIT_FILES = ("eigen_test_files.txt", "test_files.txt")
-IMAGE_SUFFIXES = (".png", ".jpg")
 #: Garg et al.'s crop as fractions of (H, H, W, W): rows [top, bottom), columns [left, right).
 GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
-#: bytes of one Velodyne point: float32 x, y, z, reflectance.
-POINT_BYTES = 16
-
-_SIDES = {"l": 2, "r": 3}
-_DRIVE = re.compile(r"(?P<date>[^/\s]+)/(?P<drive>[^/\s]+)")
-_IMAGE_PATH = re.compile(
-    r"(?P<date>[^/\s]+)/(?P<drive>[^/\s]+)/image_0(?P<camera>[23])/data/(?P<frame>[0-9]+)\.(png|jpg)"
-)
-_FRAME = re.compile(r"[0-9]+")
 
 Progress = Callable[[int, int], None]
-
-
-@dataclasses.dataclass(frozen=True)
-class SplitEntry:
-    """One split line: the image of `camera` (2 left, 3 right) at `frame` of `<date>/<drive>`."""
-
-    date: str
-    drive: str
-    frame: int
-    camera: int
-
-    @property
-    def name(self) -> str:
-        return f"{self.drive}/image_0{self.camera}/{self.frame:010d}"
-
-    def folder(self, root: Path) -> Path:
-        return root / self.date / self.drive
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class CameraCalibration:
-    """What the ground truth of one rectified colour camera of one drive day needs.
-
-    Attributes:
-        K: intrinsics [3, 3], P_rect_0k[:, :3].
-        P_image_from_velo: [3, 4] = P_rect_0k · R_rect_00 (as 4x4) · T_cam0_from_velo.
-        image_size: (width, height) from S_rect_02.
-    """
-
-    K: np.ndarray
-    P_image_from_velo: np.ndarray
-    image_size: tuple[int, int]
 
 
 # ----------------------------------------------------------------- split file
@@ -130,80 +77,16 @@ def find_split_file(data_dir: Path) -> Path:
 
 
 def read_eigen_split(path: Path) -> list[SplitEntry]:
-    """The entries of a split file in line order (blank lines skipped), either accepted form.
+    """The entries of a test split file in line order (`rmd_tf.devkits.kitti.read_split`).
 
     Raises:
-        FormatError: naming the file (and line) when it is missing, not UTF-8, empty, has a
-            line of neither form, or lists one image twice.
+        FormatError: naming the file (and line) when it is missing, empty, not UTF-8, lists
+            no image, has a line of neither form, or lists one image twice.
     """
-    require_file(path, "split file")
-    lines = read_text_lines(path)
-    entries: dict[str, SplitEntry] = {}
-    first_line: dict[str, int] = {}
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        entry = parse_split_line(line, f"{path}:{number}")
-        if entry.name in entries:
-            raise FormatError(f"{path}:{number}: {entry.name} already listed on line {first_line[entry.name]}")
-        entries[entry.name] = entry
-        first_line[entry.name] = number
-    if not entries:
-        raise FormatError(f"{path}: the split file lists no images")
-    return list(entries.values())
-
-
-def parse_split_line(line: str, where: str) -> SplitEntry:
-    """One split line of either form; `where` prefixes the error message."""
-    tokens = line.split()
-    path = _IMAGE_PATH.fullmatch(tokens[0])
-    if path and len(tokens) <= 2:
-        return SplitEntry(path["date"], path["drive"], int(path["frame"]), int(path["camera"]))
-    drive = _DRIVE.fullmatch(tokens[0])
-    if (drive and len(tokens) in (2, 3) and _FRAME.fullmatch(tokens[1])
-            and (len(tokens) == 2 or tokens[2] in _SIDES)):
-        camera = _SIDES[tokens[2]] if len(tokens) == 3 else _SIDES["l"]
-        return SplitEntry(drive["date"], drive["drive"], int(tokens[1]), camera)
-    raise FormatError(f"{where}: expected '<date>/<drive> <frame> [l|r]' or "
-                      f"'<date>/<drive>/image_0[23]/data/<frame>.png|jpg [right path]', got {line.strip()!r}")
-
-
-# ---------------------------------------------------------------- calibration
-def read_camera_calibration(date_dir: Path, camera: int) -> CameraCalibration:
-    """Camera 2 or 3 of `<date_dir>/calib_cam_to_cam.txt` with `calib_velo_to_cam.txt`.
-
-    Raises:
-        FormatError: naming the file that is missing or malformed.
-    """
-    cam_path = require_file(date_dir / "calib_cam_to_cam.txt", "KITTI camera calibration")
-    velo_path = require_file(date_dir / "calib_velo_to_cam.txt", "KITTI Velodyne calibration")
-    values = read_kitti_calib(cam_path)
-    stereo = kitti_stereo_calibration(values, source=cam_path)
-    P_rect = _kitti_array(values, f"P_rect_0{camera}", (3, 4), f"{cam_path}: ")
-    R_rect = np.eye(4)
-    R_rect[:3, :3] = _kitti_array(values, "R_rect_00", (3, 3), f"{cam_path}: ")
-    T_cam0_from_velo = read_kitti_velo_to_cam(velo_path)
-    return CameraCalibration(
-        K=stereo.K_left if camera == 2 else stereo.K_right,
-        P_image_from_velo=P_rect @ R_rect @ T_cam0_from_velo,
-        image_size=stereo.image_size,
-    )
+    return read_split(require_file(path, "split file"))
 
 
 # ------------------------------------------------------------- ground truth
-def read_velodyne_points(path: Path) -> np.ndarray:
-    """float32 [N, 4] (x forward, y left, z up, reflectance) of one little-endian .bin scan.
-
-    Raises:
-        FormatError: naming the file when it is missing, empty or not whole 16-byte points.
-    """
-    size = require_file(path, "Velodyne scan").stat().st_size
-    if size % POINT_BYTES:
-        raise FormatError(f"{path}: {size} bytes is not a whole number of {POINT_BYTES}-byte points "
-                          "(float32 x, y, z, reflectance); truncated?")
-    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
-
-
 def velodyne_depth_map(
     points: np.ndarray,
     P_image_from_velo: np.ndarray,
@@ -351,7 +234,7 @@ class KittiEigen(Benchmark):
     def load(self, name: str) -> Sample:
         entry = self._entry(name)
         calibration = self._calibration(entry)
-        image_path = self._image_path(entry)
+        image_path = find_image(self.root, entry)
         image = read_image_uint8(image_path)
         width, height = calibration.image_size
         if image.shape[:2] != (height, width):
@@ -367,8 +250,8 @@ class KittiEigen(Benchmark):
     def velodyne_depth(self, name: str) -> np.ndarray:
         """Ground truth float32 [H, W] of `name` projected from its scan (never from the cache)."""
         entry = self._entry(name)
-        scan = entry.folder(self.root) / "velodyne_points" / "data" / f"{entry.frame:010d}.bin"
         calibration = self._calibration(entry)
+        scan = require_file(velodyne_scan_path(self.root, entry), "Velodyne scan")
         return velodyne_depth_map(read_velodyne_points(scan), calibration.P_image_from_velo,
                                   calibration.image_size, self.depth_kind)
 
@@ -386,16 +269,11 @@ class KittiEigen(Benchmark):
     def _calibration(self, entry: SplitEntry) -> CameraCalibration:
         key = (entry.date, entry.camera)
         if key not in self._calibrations:
-            self._calibrations[key] = read_camera_calibration(self.root / entry.date, entry.camera)
+            date_dir = self.root / entry.date
+            require_file(date_dir / CAM_TO_CAM, "KITTI camera calibration")
+            require_file(date_dir / VELO_TO_CAM, "KITTI Velodyne calibration")
+            self._calibrations[key] = read_camera_calibration(date_dir, entry.camera)
         return self._calibrations[key]
-
-    def _image_path(self, entry: SplitEntry) -> Path:
-        folder = entry.folder(self.root) / f"image_0{entry.camera}" / "data"
-        candidates = [folder / f"{entry.frame:010d}{suffix}" for suffix in IMAGE_SUFFIXES]
-        for path in candidates:
-            if path.is_file():
-                return path
-        raise FormatError(f"{candidates[0]}: missing (image; {candidates[1].name} not found either)")
 
     def _cache(self) -> np.ndarray:
         if self._cache_data is None:

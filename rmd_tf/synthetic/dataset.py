@@ -10,8 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rmd_tf.data import synthetic
 from rmd_tf.data.manifest import Manifest, PairRecord, write_manifest
+from rmd_tf.synthetic.render import render_stereo_pair
+from rmd_tf.synthetic.writers import write_stereo_pair
 
 MANIFEST_NAME = "manifest.json"
 
@@ -27,6 +28,14 @@ def write_stereo_dataset(
 ) -> Path:
     """Renders one stereo pair per seed into `folder`/<kind>_<seed>/ and writes `folder`/manifest.json.
 
+    Args:
+        folder: created if missing.
+        kind: "indoor" or "outdoor".
+        seeds: one scene seed per pair.
+        height, width: rendered (and stored) image size in pixels.
+        baseline: metres between the cameras; None: `DEFAULT_BASELINE[kind]`.
+        dataset: the manifest's and every record's data-set name.
+
     Returns:
         The manifest path. Ground-truth depth of each view is in
         <kind>_<seed>/depths/{left,right}.npy beside the images.
@@ -34,9 +43,9 @@ def write_stereo_dataset(
     folder = Path(folder)
     records = []
     for seed in seeds:
-        pair = synthetic.render_stereo_pair(kind, seed, height=height, width=width, baseline=baseline)
+        pair = render_stereo_pair(kind, seed, height=height, width=width, baseline=baseline)
         scene = f"{kind}_{seed}"
-        synthetic.write_stereo_pair(folder / scene, pair)
+        write_stereo_pair(folder / scene, pair)
         records.append(
             PairRecord(
                 scene=scene,

@@ -1,0 +1,180 @@
+"""The jobs of `rmd-bench`: which measurements a run makes, and running one, here or in a child.
+
+A job is one part at one configuration, written PART:PRECISION:XLA:HxW ('-' where a field
+does not apply), which is also how a --isolate parent hands it to its child process
+(`python -m rmd_tf.bench.main --job=...`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import keras
+
+from rmd_tf.bench import measure
+from rmd_tf.errors import InputError
+from rmd_tf.model.depth_net import check_input_size
+
+if TYPE_CHECKING:  # the type only: main imports this module
+    from rmd_tf.bench.main import Settings
+
+PARTS = ("peaks", "train", "inference", "pipeline")
+PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
+XLA = {"off": False, "on": True}
+SIZE_PATTERN = re.compile(r"^(\d+)x(\d+)$")
+CPU_CHAIN, GPU_CHAIN = 1, 8
+# Peaks are measured in these dtypes everywhere, and in float16 too on a GPU.
+PEAK_DTYPES = ("float32", "bfloat16")
+# Flags a --isolate child gets from its parent, besides --job and --output.
+FORWARDED_FLAGS = (
+    "pairs", "inference_batch", "warmup", "repeats", "pipeline_batches", "synthetic_pairs",
+    "pipeline_augment", "pipeline_source_size", "conv_shape", "matmul_size", "peak_chain",
+)
+
+
+def parse_hxw(text: str, flag: str) -> tuple[int, int]:
+    """'375x1242' -> (375, 1242): any positive HEIGHTxWIDTH; InputError naming --`flag` otherwise."""
+    match = SIZE_PATTERN.match(text.strip())
+    if not match:
+        raise InputError(f"--{flag}: {text!r} is not HEIGHTxWIDTH, e.g. 256x512")
+    height, width = int(match.group(1)), int(match.group(2))
+    if min(height, width) < 1:
+        raise InputError(f"--{flag}: {text!r} needs a positive height and width")
+    return height, width
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'256x512' -> (256, 512); both sides positive multiples of 32 (a --sizes entry)."""
+    height, width = parse_hxw(text, "sizes")
+    try:
+        check_input_size(height, width)
+    except InputError as error:
+        raise InputError(f"--sizes: {text}: {error}") from error
+    return height, width
+
+
+# ---------------------------------------------------------------------- jobs
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One measurement: a part at one configuration (None where it does not apply)."""
+
+    part: str
+    precision: str | None = None
+    xla: bool | None = None
+    size: tuple[int, int] | None = None
+
+    def spec(self) -> str:
+        """PART:PRECISION:XLA:HxW, '-' for what does not apply (what --job takes)."""
+        xla = "-" if self.xla is None else ("on" if self.xla else "off")
+        size = "-" if self.size is None else f"{self.size[0]}x{self.size[1]}"
+        return f"{self.part}:{self.precision or '-'}:{xla}:{size}"
+
+    @classmethod
+    def parse(cls, spec: str) -> Job:
+        """The job of a `spec()` string; raises InputError on anything else."""
+        fields = spec.split(":")
+        known = len(fields) == 4 and fields[0] in PARTS and fields[2] in ("-", *XLA)
+        if not known or fields[1] not in ("-", *PRECISIONS, *PEAK_DTYPES, "float16"):
+            raise InputError(f"--job takes PART:PRECISION:XLA:HxW, got {spec!r}")
+        part, precision, xla, size = (None if f == "-" else f for f in fields)
+        return cls(part, precision, None if xla is None else XLA[xla], None if size is None else parse_size(size))
+
+    def fields(self) -> dict:
+        """The configuration columns of this job's records."""
+        size = None if self.size is None else f"{self.size[0]}x{self.size[1]}"
+        return {"part": self.part, "precision": self.precision, "xla": self.xla, "size": size}
+
+
+def plan_jobs(settings: Settings, has_gpu: bool) -> tuple[list[Job], list[dict]]:
+    """The jobs to run, and a 'skipped' record for each precision this device cannot run.
+
+    A peaks job's `precision` is the dtype of its conv and matmul.
+    """
+    jobs, skipped = [], []
+    if "peaks" in settings.parts:
+        jobs.extend(Job("peaks", dtype) for dtype in PEAK_DTYPES + (("float16",) if has_gpu else ()))
+    precisions = list(settings.precisions)
+    if "mixed_float16" in precisions and not has_gpu and {"train", "inference"} & set(settings.parts):
+        precisions.remove("mixed_float16")
+        skipped.append({"part": "train/inference", "precision": "mixed_float16", "xla": None, "size": None,
+                        "status": "skipped", "note": "mixed_float16 needs a GPU (CPUs emulate float16)"})
+    for size in settings.sizes:
+        if "pipeline" in settings.parts:
+            jobs.append(Job("pipeline", size=size))
+        for precision in precisions:
+            if "inference" in settings.parts:
+                jobs.append(Job("inference", precision, size=size))
+            if "train" in settings.parts:
+                jobs.extend(Job("train", precision, xla, size) for xla in settings.xla)
+    return jobs, skipped
+
+
+def _measure(job: Job, settings: Settings) -> list[dict]:
+    """The records of `job`'s measurement (`rmd_tf.bench.measure`), without the memory columns."""
+    s = settings
+    if job.part == "peaks":
+        chain = s.peak_chain or (GPU_CHAIN if measure.gpus() else CPU_CHAIN)
+        records = [measure.conv_peak(s.conv_shape, job.precision, chain, s.warmup, s.repeats),
+                   measure.matmul_peak(s.matmul_size, job.precision, chain, s.warmup, s.repeats)]
+        return [{**r, "chain": chain} for r in records]
+    height, width = job.size
+    if job.part == "train":
+        return [measure.train_rate(height, width, job.precision, job.xla, s.pairs, s.warmup, s.repeats)]
+    if job.part == "inference":
+        return [measure.inference_rate(height, width, job.precision, s.inference_batch, s.warmup, s.repeats)]
+    source = parse_hxw(s.pipeline_source_size, "pipeline_source_size") if s.pipeline_source_size else None
+    return [measure.pipeline_rate(height, width, s.pairs, s.synthetic_pairs, s.pipeline_batches,
+                                  s.warmup, s.repeats, s.pipeline_augment, source)]
+
+
+def run_job(job: Job, settings: Settings) -> list[dict]:
+    """Runs `job` in this process; restores the global Keras policy afterwards."""
+    policy = keras.mixed_precision.global_policy()
+    start_peak = measure.peak_rss_mib()
+    measure.reset_gpu_memory_peak()
+    start = time.perf_counter()
+    try:
+        records = _measure(job, settings)
+    finally:
+        keras.mixed_precision.set_global_policy(policy)
+        gc.collect()
+    memory = {
+        "peak_rss_mib": measure.peak_rss_mib(),
+        # Exact only in a fresh process (--isolate): an earlier, higher peak hides a later one.
+        "rss_growth_mib": measure.peak_rss_mib() - start_peak,
+        "gpu_peak_mib": measure.gpu_memory_peak_mib(),
+        "isolated": settings.isolate,
+        "wall_seconds": time.perf_counter() - start,
+    }
+    return [{**job.fields(), **record, **memory, "status": "ok"} for record in records]
+
+
+def run_isolated(job: Job, settings: Settings) -> list[dict]:
+    """Runs `job` in a fresh `python -m rmd_tf.bench.main --job=...` and reads its records."""
+    with tempfile.TemporaryDirectory() as folder:
+        output = Path(folder) / "job.json"
+        command = [sys.executable, "-m", "rmd_tf.bench.main", f"--job={job.spec()}", f"--output={output}"]
+        for name in FORWARDED_FLAGS:
+            value = getattr(settings, name)
+            command.append(f"--{name}={','.join(map(str, value)) if isinstance(value, tuple) else value}")
+        # The child imports this very rmd_tf, wherever the parent found it.
+        package_root = str(Path(__file__).resolve().parents[2])
+        search_path = os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))
+        environment = {"TF_CPP_MIN_LOG_LEVEL": "2", **os.environ, "PYTHONPATH": search_path}
+        finished = subprocess.run(command, check=False, capture_output=True, text=True, env=environment)
+        if finished.returncode != 0 or not output.is_file():
+            lines = [line for line in finished.stderr.splitlines() if line.strip()]
+            reason = f"signal {-finished.returncode} (out of memory?)" if finished.returncode < 0 else \
+                f"exit status {finished.returncode}"
+            raise RuntimeError(f"the child process ended with {reason}: " + " | ".join(lines[-3:]))
+        return json.loads(output.read_text(encoding="utf-8"))["records"]

@@ -1,0 +1,106 @@
+"""The report of `rmd-bench`: derived figures (GFLOP/s, fraction of peak), progress lines, the table."""
+
+from __future__ import annotations
+
+from rmd_tf.bench import measure
+from rmd_tf.bench.flops import train_step_flops
+
+CONVENTIONS = {
+    "rate": "work / median call time over --repeats calls after --warmup; spread: slowest..fastest call",
+    "flops": "multiply-adds x 2 of conv and dense layers, counted on the model (rmd_tf.bench.flops); "
+             "bias, batch norm, activations and the warp/loss are left out",
+    "train_flops": "3 x forward FLOPs per image, 2 images per pair",
+    "inference_flops": "forward FLOPs per image (the signature's resize and exp are left out)",
+    "fraction_of_conv_peak": "GFLOP/s over the measured 3x3 conv peak of the policy's compute dtype",
+    "pipeline": "pairs/s over the fastest training configuration's pairs/s at the same size",
+    "memory": "peak_rss_mib: the process's peak resident memory after the measurement; with "
+              "--isolate each measurement has its own process and rss_growth_mib is its growth over "
+              "the process's start-up; without, the peak is a running one over all earlier measurements",
+}
+
+
+def progress_line(record: dict) -> str:
+    """One finished measurement in words."""
+    what = " ".join(str(record[key]) for key in ("op", "dtype") if key in record)
+    if record["status"] != "ok":
+        return f"{what} {record['status']}: {record['note']}".strip()
+    return (f"{what} {_number(record['rate'])} {record['unit']} ({_number(record['rate_low'])}-"
+            f"{_number(record['rate_high'])}), peak RSS {_number(record['peak_rss_mib'])} MiB").strip()
+
+
+def add_derived_figures(records: list[dict], pairs: int) -> None:
+    """Adds GFLOP/s and the fraction of the conv peak (train, inference) and the pipeline's
+    rate relative to training, in place."""
+    ok = [r for r in records if r["status"] == "ok"]
+    conv_peaks = {r["dtype"]: r["rate"] for r in ok if r["part"] == "peaks" and r["op"] == "conv3x3"}
+    for record in ok:
+        if record["part"] not in ("train", "inference"):
+            continue
+        forward = record["model_flops"]["forward"]
+        # Per image: a training image costs forward + backward = 3 x forward.
+        per_image = train_step_flops(forward, pairs) // (2 * pairs) if record["part"] == "train" else forward
+        record["flops_per_image"] = per_image
+        for key in ("rate", "rate_low", "rate_high"):
+            record[key.replace("rate", "gflops")] = record[key] * per_image / 1e9
+        peak = conv_peaks.get(measure.POLICY_COMPUTE_DTYPE[record["precision"]])
+        record["fraction_of_conv_peak"] = None if peak is None else record["gflops"] / peak
+    for record in ok:
+        if record["part"] != "pipeline":
+            continue
+        trained = [r for r in ok if r["part"] == "train" and r["size"] == record["size"]]
+        if trained:
+            fastest = max(trained, key=lambda r: r["rate"])
+            record["relative_to_training"] = record["rate"] / (fastest["rate"] / 2)  # images -> pairs
+            record["training_reference"] = config_label(fastest)
+
+
+def config_label(record: dict) -> str:
+    """The configuration of a record in words: 'float32, XLA on', 'augmented', 'bfloat16' (peaks)."""
+    if record["part"] == "peaks":
+        return record["precision"]
+    if record["part"] == "pipeline":
+        if "augment" not in record:  # a failed job: nothing was measured
+            return "-"
+        label = "augmented" if record["augment"] else "not augmented"
+        return label if record["source_size"] == record["size"] else f"{label}, from {record['source_size']} PNGs"
+    label = record["precision"]
+    return label if record.get("xla") is None else f"{label}, XLA {'on' if record['xla'] else 'off'}"
+
+
+def _number(value: float) -> str:
+    return f"{value:.0f}" if abs(value) >= 100 else f"{value:.3g}"
+
+
+def table_row(record: dict) -> list[str]:
+    """The cells of one record in `markdown_table`'s columns."""
+    part = f"{record['op']} peak" if "op" in record else record["part"]
+    size = record.get("shape") if record["part"] == "peaks" else record.get("size")
+    cells = [config_label(record), size or "all", part]
+    if record["status"] != "ok":
+        return cells + [f"{record['status']}: {record['note']}", "", "", "", ""]
+    gflops = record["rate"] if record["part"] == "peaks" else record.get("gflops")
+    if record["part"] == "pipeline":
+        relative = record.get("relative_to_training")
+        fraction = "-" if relative is None else f"{relative:.2f}x training"
+    else:
+        fraction = record.get("fraction_of_conv_peak")
+        fraction = "-" if fraction is None or record["part"] == "peaks" else f"{fraction:.1%}"
+    memory = _number(record["peak_rss_mib"])
+    if record.get("isolated"):
+        memory += f" (+{_number(record['rss_growth_mib'])})"
+    if record.get("gpu_peak_mib") is not None:
+        memory += f", GPU {_number(record['gpu_peak_mib'])}"
+    return cells + [
+        f"{_number(record['rate'])} {record['unit']}",
+        f"{_number(record['rate_low'])}-{_number(record['rate_high'])}",
+        "-" if gflops is None else _number(gflops),
+        fraction,
+        memory,
+    ]
+
+
+def markdown_table(records: list[dict]) -> str:
+    """Every record as a row of a Markdown table (config, size, part, rate, spread, GFLOP/s, ...)."""
+    header = ["config", "size", "part", "rate", "spread", "GFLOP/s", "of peak", "peak RSS MiB"]
+    rows = [header, ["---"] * len(header)] + [table_row(r) for r in records]
+    return "\n".join("| " + " | ".join(row) + " |" for row in rows)

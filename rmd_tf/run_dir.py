@@ -1,0 +1,77 @@
+"""The layout of a training run folder, written down once.
+
+    <model_dir>/
+        flags.json      the run's settings, flat flag names -> values (a rerun reports changes)
+        checkpoints/    tf.train.CheckpointManager files (model, optimizer, data position)
+        train/          TensorBoard summaries
+
+Everything that reads or writes a run (the trainer, restore, export, predict, evaluate, the
+demo) goes through `RunDir`, so the names live here alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from rmd_tf.errors import FormatError
+from rmd_tf.fileio import write_text_atomic
+
+FLAGS_FILE = "flags.json"
+CHECKPOINTS = "checkpoints"
+SUMMARIES = "train"
+
+
+class RunDir:
+    """A training run folder (it need not exist yet)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    def __repr__(self) -> str:
+        return f"RunDir({str(self.path)!r})"
+
+    @property
+    def flags_file(self) -> Path:
+        return self.path / FLAGS_FILE
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / CHECKPOINTS
+
+    @property
+    def summaries(self) -> Path:
+        return self.path / SUMMARIES
+
+    def is_run(self) -> bool:
+        """Whether the folder holds a run's saved settings."""
+        return self.flags_file.is_file()
+
+    def latest_checkpoint(self) -> str | None:
+        """The newest checkpoint's prefix, or None when the run has none yet."""
+        import tensorflow as tf  # noqa: PLC0415  (readers of flags.json need no TensorFlow)
+
+        return tf.train.latest_checkpoint(str(self.checkpoints))
+
+    def read_settings(self) -> dict[str, Any]:
+        """The saved settings (flat flag names -> values).
+
+        Raises:
+            FormatError: naming the file when it is missing or not a JSON object.
+        """
+        try:
+            settings = json.loads(self.flags_file.read_text(encoding="utf-8"))
+        except FileNotFoundError as error:
+            raise FormatError(f"{self.path}: not a training run folder (no {FLAGS_FILE})") from error
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise FormatError(f"{self.flags_file}: not readable JSON ({error})") from error
+        if not isinstance(settings, dict):
+            raise FormatError(f"{self.flags_file}: expected a JSON object of settings")
+        return settings
+
+    def write_settings(self, settings: dict[str, Any]) -> None:
+        """Writes the settings atomically (creating the folder)."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.flags_file, json.dumps(settings, indent=1, sort_keys=True))

@@ -1,0 +1,100 @@
+"""Rendered views on disk: PNG images, float32 depth and cameras.json, ready for COLMAP."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rmd_tf.synthetic.render import Sequence, StereoPair
+
+
+def write_stereo_pair(directory: str | Path, pair: StereoPair) -> Path:
+    """Writes a stereo pair as images/left.png, images/right.png, depths/*.npy, cameras.json.
+
+    Args:
+        directory: created if missing.
+        pair: from `render_stereo_pair`.
+
+    Returns:
+        The path of cameras.json (format: see `_write_views`).
+    """
+    return _write_views(
+        Path(directory),
+        names=("left", "right"),
+        images=(pair.image1, pair.image2),
+        depths=(pair.depth1, pair.depth2),
+        K=pair.K,
+        cam_from_world=(pair.cam_from_world1, pair.cam_from_world2),
+        metadata={
+            "capture": "stereo", "kind": pair.kind, "seed": pair.seed, "baseline": pair.baseline,
+        },
+    )
+
+
+def write_sequence(directory: str | Path, sequence: Sequence) -> Path:
+    """Writes a sequence as images/000000.png ..., depths/000000.npy ..., cameras.json.
+
+    Measured with pycolmap 4.2.1 on 12-frame 320x240 sequences (PINHOLE, the
+    intrinsics given): `global_mapping` recovered every tested scene, while
+    `incremental_mapping` with default options found no initial pair in some
+    outdoor ones and converged to wrong poses.
+
+    Args:
+        directory: created if missing.
+        sequence: from `render_sequence`.
+
+    Returns:
+        The path of cameras.json (format: see `_write_views`).
+    """
+    return _write_views(
+        Path(directory),
+        names=tuple(f"{i:06d}" for i in range(len(sequence.images))),
+        images=tuple(sequence.images),
+        depths=tuple(sequence.depths),
+        K=sequence.K,
+        cam_from_world=tuple(sequence.cam_from_world),
+        metadata={"capture": "sequence", "kind": sequence.kind, "seed": sequence.seed},
+    )
+
+
+def _write_views(
+    directory: Path, names, images, depths, K: np.ndarray, cam_from_world, metadata: dict
+) -> Path:
+    """Writes views and their ground truth; images/ holds only images, ready for COLMAP.
+
+    cameras.json holds the metadata plus "height", "width", "K" (this project's
+    convention, integer = pixel centre), "colmap_pinhole_params" [fx, fy, cx, cy]
+    (COLMAP puts the top-left pixel centre at (0.5, 0.5), so cx, cy are 0.5 larger)
+    and "frames": a list of {"image", "depth" (paths relative to `directory`),
+    "cam_from_world" [4, 4] (world -> camera)}. Depth files are float32 [H, W]
+    z-depth in metres.
+    """
+    (directory / "images").mkdir(parents=True, exist_ok=True)
+    (directory / "depths").mkdir(parents=True, exist_ok=True)
+    frames = []
+    for name, image, depth, pose in zip(names, images, depths, cam_from_world):
+        image_path, depth_path = f"images/{name}.png", f"depths/{name}.npy"
+        pixels = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+        if not cv2.imwrite(str(directory / image_path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {directory / image_path}")
+        np.save(directory / depth_path, np.asarray(depth, np.float32))
+        frames.append(
+            {"image": image_path, "depth": depth_path, "cam_from_world": np.asarray(pose).tolist()}
+        )
+    height, width = np.shape(images[0])[:2]
+    cameras = dict(metadata)
+    cameras.update(
+        height=int(height),
+        width=int(width),
+        K=np.asarray(K).tolist(),
+        colmap_pinhole_params=[
+            float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5
+        ],
+        frames=frames,
+    )
+    path = directory / "cameras.json"
+    path.write_text(json.dumps(cameras, indent=2))
+    return path

@@ -1,0 +1,160 @@
+"""rmd-train's settings: the flags are those of before the nested config, flags.json round trips,
+every experiment flag file parses, and the demo's and the preprocessing apps' flags come from
+the same fields."""
+
+from pathlib import Path
+
+import pytest
+from absl import flags
+
+from preprocess.pairs import PairCriteria
+from rmd_tf import config_flags
+from rmd_tf.config_flags import override, to_flat_dict
+from rmd_tf.errors import InputError
+from rmd_tf.run_dir import RunDir
+from rmd_tf.train.config import TrainConfig, define_flags, differences, from_flags, read_run_config
+
+EXPERIMENTS = Path(__file__).parent.parent / "experiments"
+
+# rmd-train's flags before TrainConfig was nested (name: (type, default)), dumped from that code.
+RMD_TRAIN_FLAGS = {
+    "manifests": ("list", []),
+    "manifest_weights": ("list", []),
+    "model_dir": ("string", ""),
+    "height": ("int", 256),
+    "width": ("int", 512),
+    "batch_size": ("int", 12),
+    "epochs": ("int", 25),
+    "max_steps": ("int", 0),
+    "max_minutes": ("float", 0.0),
+    "learning_rate": ("float", 0.0001),
+    "lr_power": ("float", 0.9),
+    "adam_beta1": ("float", 0.9),
+    "adam_beta2": ("float", 0.999),
+    "adam_epsilon": ("float", 1e-07),
+    "photometric_weight": ("float", 0.15),
+    "ssim_weight": ("float", 0.85),
+    "geometric_weight": ("float", 0.1),
+    "smoothness_weight": ("float", 0.01),
+    "smoothness_c": ("float", 5.0),
+    "num_scales": ("int", 4),
+    "scale_transform": ("bool", True),
+    "augment": ("bool", True),
+    "views_per_scene": ("int", 40),
+    "views_per_scene_datasets": ("list", ["mannequin", "sfm"]),
+    "encoder_weights": ("string", "imagenet"),
+    "precision": ("enum", "auto"),
+    "jit_compile": ("bool", False),
+    "loss_jit_compile": ("bool", True),
+    "strategy": ("enum", "default"),
+    "devices": ("list", []),
+    "logical_cpu_devices": ("int", 0),
+    "tpu": ("string", ""),
+    "seed": ("int", 0),
+    "skip_bad_records": ("bool", False),
+    "checkpoint_every_steps": ("int", 500),
+    "keep_checkpoints": ("int", 3),
+    "summary_every_steps": ("int", 50),
+    "image_summary_every_steps": ("int", 1000),
+    "log_every_seconds": ("float", 10.0),
+    "max_consecutive_nonfinite": ("int", 20),
+    "bn_recalibration_batches": ("int", 50),
+}
+FLAG_TYPES = {"comma separated list of strings": "list", "string enum": "enum"}
+
+
+def train_flags(*argv) -> flags.FlagValues:
+    values = flags.FlagValues()
+    define_flags(values)
+    values(["rmd-train", *argv])
+    return values
+
+
+def test_the_flags_are_those_of_before():
+    values = train_flags()
+    defined = {name: (FLAG_TYPES.get(flag.flag_type(), flag.flag_type()), flag.default)
+               for name, flag in values._flags().items()}
+    assert defined == RMD_TRAIN_FLAGS
+    assert {flag.name for flag in values.get_flags_for_module("rmd_tf.train.config")} == set(RMD_TRAIN_FLAGS)
+    assert values["photometric_weight"].help == "λ_ph, weight of the masked L1 photometric loss (paper: 0.15)."
+    assert values["ssim_weight"].help == "λ_ssim, weight of the 1 - SSIM loss (paper: 0.85)."
+    assert values["geometric_weight"].help == "λ_gc, weight of the geometric consistency loss (paper: 0.1)."
+    assert values["smoothness_weight"].help == "λ_s at full resolution; scale s uses λ_s / s (paper: 0.01)."
+    assert values["precision"].help == ("<auto|float32|mixed_bfloat16|mixed_float16>: float32 | mixed_bfloat16 | "
+                                        "mixed_float16 | auto (fp16 on GPUs, bf16 on CPUs with AMX/AVX512-BF16).")
+    assert from_flags(values) == TrainConfig()
+
+
+def test_flags_reach_their_nested_settings():
+    config = from_flags(train_flags("--height=128", "--batch_size=3", "--manifest_weights=1,2",
+                                    "--smoothness_weight=0.02", "--noscale_transform", "--lr_power=1",
+                                    "--strategy=mirrored", "--max_minutes=5", "--keep_checkpoints=7"))
+    assert config.data.pipeline.height == 128 and config.data.pipeline.batch_size == 3
+    assert config.data.manifest_weights == [1.0, 2.0]
+    assert config.loss.weights["smoothness"] == 0.02 and config.loss.weights["photometric"] == 0.15
+    assert config.loss.scale_transform is False and config.optimizer.lr_power == 1.0
+    assert config.runtime.strategy == "mirrored" and config.schedule.max_minutes == 5.0
+    assert config.run.keep_checkpoints == 7
+
+
+def test_bad_values_fail_when_the_config_is_built():
+    with pytest.raises(InputError, match="height must be a positive multiple of 32"):
+        from_flags(train_flags("--height=100"))
+    with pytest.raises(flags.IllegalFlagValueError):
+        train_flags("--precision=float8")
+
+
+def test_flags_json_keeps_its_flat_format_and_old_runs_load(tmp_path):
+    config = override(TrainConfig(), height=96, learning_rate=5e-4, manifests=["a.json"], ssim_weight=0.5)
+    flat = to_flat_dict(config)
+    assert set(flat) == set(RMD_TRAIN_FLAGS)
+    assert flat["height"] == 96 and flat["ssim_weight"] == 0.5 and flat["manifests"] == ["a.json"]
+    # A run written before: flat names, a setting retired since, one added since (its default).
+    saved = {**flat, "retired_setting": 1}
+    del saved["keep_checkpoints"]
+    RunDir(tmp_path).write_settings(saved)
+    assert read_run_config(RunDir(tmp_path)) == config
+
+
+def test_differences_name_each_changed_setting():
+    saved = to_flat_dict(TrainConfig())
+    current = to_flat_dict(override(TrainConfig(), learning_rate=5e-4, geometric_weight=0.2))
+    assert differences(saved, current) == {"learning_rate": (1e-4, 5e-4), "geometric_weight": (0.1, 0.2)}
+    assert differences(current, current) == {}
+
+
+@pytest.mark.parametrize("path", sorted(EXPERIMENTS.glob("*.flags")), ids=lambda path: path.name)
+def test_every_experiment_flag_file_builds_a_config(path):
+    config = from_flags(train_flags(f"--flagfile={path}"))
+    text = path.read_text(encoding="utf-8")
+    assert config.loss.scale_transform is ("--noscale_transform" not in text)
+    assert config.run.model_dir == f"workspace/runs/{path.stem}"
+    assert config.data.manifests and all(m.endswith("manifest.json") for m in config.data.manifests)
+    height = next(line for line in text.splitlines() if line.startswith("--height="))
+    assert config.data.pipeline.height == int(height.split("=")[1])
+    if "--manifest_weights=1,1" in text:
+        assert config.data.manifest_weights == [1.0, 1.0]
+
+
+def test_the_demo_trains_with_overrides_of_rmd_trains_settings():
+    from rmd_tf.demo.main import DEMO_TRAINING, TRAINING_FLAGS
+
+    assert DEMO_TRAINING == override(TrainConfig(), height=96, width=128, batch_size=4, max_steps=2000,
+                                     max_minutes=10.0, learning_rate=1e-3, encoder_weights="none",
+                                     checkpoint_every_steps=100, summary_every_steps=5,
+                                     image_summary_every_steps=200)
+    values = flags.FlagValues()
+    config_flags.define_flags(DEMO_TRAINING, values, only=TRAINING_FLAGS)
+    values(["rmd-demo", "--width=160"])
+    assert values["height"].default == 96 and values["height"].help == train_flags()["height"].help
+    demo = config_flags.from_flags(DEMO_TRAINING, values, only=TRAINING_FLAGS)
+    assert demo == override(DEMO_TRAINING, width=160)
+
+
+def test_pair_criteria_flags_come_from_its_fields():
+    values = flags.FlagValues()
+    config_flags.define_flags(PairCriteria, values)
+    config_flags.define_flags(PairCriteria, values, skip_defined=True)  # a second app in one process
+    values(["rmd-sfm", "--max_rotation_deg=10"])
+    assert config_flags.from_flags(PairCriteria, values) == PairCriteria(max_rotation_deg=10.0)
+    assert values["min_covisibility"].help == "Smallest fraction of shared sparse points of a training pair."

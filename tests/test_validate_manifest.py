@@ -1,0 +1,57 @@
+"""Tests for rmd_tf/data/validate_manifest.py, the `rmd-validate-manifest` program."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+from absl import flags
+from manifest_helpers import break_file, good_manifest, written
+
+from rmd_tf.data import validate_manifest as cli
+
+
+def bad_manifest_file(root):
+    manifest = good_manifest(root, 3)
+    path = written(root, manifest)
+    break_file(root, manifest.pairs[1].image2, "missing")
+    return path
+
+
+def test_check_file(tmp_path, capsys):
+    good = written(tmp_path / "good", good_manifest(tmp_path / "good"))
+    assert cli.check_file(good) == 0
+    assert "0 problem(s)" in capsys.readouterr().out
+    assert cli.check_file(bad_manifest_file(tmp_path / "bad")) == 1
+    out = capsys.readouterr().out
+    assert "pairs[1] (scene 'scene1') image2: file does not exist" in out and "1 problem(s)" in out
+    broken = tmp_path / "broken.json"
+    broken.write_text("{")
+    assert cli.check_file(broken) == 1
+    assert "invalid JSON" in capsys.readouterr().out
+
+
+def test_main_in_process(tmp_path, capsys):
+    good = written(tmp_path / "good", good_manifest(tmp_path / "good"))
+    bad = bad_manifest_file(tmp_path / "bad")
+    for path, status in ((good, 0), (bad, 1)):
+        flag_values = flags.FlagValues()
+        cli.define_flags(flag_values)
+        argv = flag_values(["manifest", f"--manifest={path}"])
+        assert cli.main(argv, flag_values) == status
+    assert "pairs[1] (scene 'scene1') image2" in capsys.readouterr().out
+    flag_values = flags.FlagValues()
+    cli.define_flags(flag_values)
+    with pytest.raises(flags.IllegalFlagValueError):
+        flag_values(["manifest"])  # --manifest is required
+
+
+def test_cli_exits_1_on_a_bad_manifest(tmp_path):
+    bad = bad_manifest_file(tmp_path)
+    result = subprocess.run(
+        [sys.executable, "-m", "rmd_tf.data.validate_manifest", f"--manifest={bad}"],
+        capture_output=True, text=True, timeout=120,
+        env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"},
+    )
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "pairs[1] (scene 'scene1') image2" in result.stdout
