@@ -25,7 +25,7 @@ from absl import flags, logging
 
 from preprocess import shared_flags
 from preprocess.median_depth import median_depth
-from preprocess.runner import SceneResult, link_root, run_scenes
+from preprocess.runner import SceneResult, exit_status, link_root, run_scenes
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.data.manifest import PairRecord
@@ -136,7 +136,7 @@ def main(argv) -> int:
         lambda scene, _: process_drive(scene_to_drive[scene], root, frames[scene_to_drive[scene]]),
         FLAGS.dataset,
     )
-    return 0 if all(r.status == "done" for r in results) else 1
+    return exit_status(results)
 
 
 def run() -> None:

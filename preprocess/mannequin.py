@@ -25,7 +25,7 @@ from absl import flags, logging
 
 from preprocess import colmap, shared_flags
 from preprocess.pairs import scene_result
-from preprocess.runner import SceneResult, link_root, run_scenes
+from preprocess.runner import SceneResult, exit_status, link_root, run_scenes
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import image_files, read_bgr
@@ -156,7 +156,7 @@ def main(argv) -> int:
         lambda scene, scene_dir: process_clip(scene, scene_dir, by_scene[scene]),
         FLAGS.dataset,
     )
-    return 0 if all(r.status == "done" for r in results) else 1
+    return exit_status(results)
 
 
 def run() -> None:

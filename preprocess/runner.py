@@ -163,6 +163,11 @@ def run_scenes(
     return results
 
 
+def exit_status(results: list[SceneResult]) -> int:
+    """A preprocessing app's exit status: 0 when every scene is done, 1 when one failed."""
+    return 0 if all(result.status == "done" for result in results) else 1
+
+
 def write_outputs(output_dir: Path, results: list[SceneResult], dataset: str) -> None:
     """Writes manifest.json (finished scenes' pairs) and report.json, each atomically."""
     pairs = [record for result in results if result.status == "done" for record in result.pairs]

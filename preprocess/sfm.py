@@ -20,7 +20,7 @@ from absl import app, flags, logging
 
 from preprocess import colmap, frames, shared_flags
 from preprocess.pairs import PairCriteria, scene_result
-from preprocess.runner import SceneResult, run_scenes
+from preprocess.runner import SceneResult, exit_status, run_scenes
 from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import is_video
 from rmd_tf.errors import FormatError, InputError
@@ -151,7 +151,7 @@ def main(argv) -> int:
         lambda scene, scene_dir: process_scene(scene, scene_dir, scenes[scene]),
         FLAGS.dataset,
     )
-    return 0 if all(r.status == "done" for r in results) else 1
+    return exit_status(results)
 
 
 def run() -> None:

@@ -24,7 +24,7 @@ import tensorflow as tf
 from absl import flags, logging
 
 from rmd_tf.cli import run_app
-from rmd_tf.devkits.frames import IMAGE_SUFFIXES, is_video, video_frames
+from rmd_tf.devkits.frames import IMAGE_SUFFIXES, image_files, is_video, video_frames
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_bytes_atomic
 from rmd_tf.run_dir import FLAGS_FILE, RunDir
@@ -83,7 +83,7 @@ def input_files(source: Path) -> list[Path]:
             whose first frame cannot be read.
     """
     if source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        files = image_files(source)
         if not files:
             raise FormatError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)})")
         return files

@@ -38,7 +38,7 @@ PEAK_DTYPES = ("float32", "bfloat16")
 # Flags a --isolate child gets from its parent, besides --job and --output.
 FORWARDED_FLAGS = (
     "pairs", "inference_batch", "warmup", "repeats", "pipeline_batches", "synthetic_pairs",
-    "pipeline_augment", "pipeline_source_size", "conv_shape", "matmul_size", "peak_chain",
+    "pipeline_augment", "pipeline_source_size", "pipeline_manifests", "conv_shape", "matmul_size", "peak_chain",
 )
 
 
@@ -134,7 +134,7 @@ def _measure(job: Job, settings: Settings) -> list[dict]:
         return [measure.inference_rate(height, width, job.precision, s.inference_batch, s.warmup, s.repeats)]
     source = parse_hxw(s.pipeline_source_size, "pipeline_source_size") if s.pipeline_source_size else None
     return [measure.pipeline_rate(height, width, s.pairs, s.synthetic_pairs, s.pipeline_batches,
-                                  s.warmup, s.repeats, s.pipeline_augment, source)]
+                                  s.warmup, s.repeats, s.pipeline_augment, source, s.pipeline_manifests)]
 
 
 def run_job(job: Job, settings: Settings) -> list[dict]:

@@ -9,7 +9,8 @@ Parts (--parts):
                precision x XLA x size
     inference  images/s of the exported SavedModel's serving_default, per precision x size
     pipeline   pairs/s of the tf.data pipeline on synthetic PNGs, per size (augmented unless
-               --nopipeline_augment; PNGs rendered at --pipeline_source_size, default each size)
+               --nopipeline_augment; PNGs rendered at --pipeline_source_size, default each size),
+               or on your own manifests (--pipeline_manifests)
 
 Training and inference rates are also given as GFLOP/s, from FLOPs counted on the model
 (`rmd_tf.bench.flops`; a training step counts 3 x forward for 2 images per pair), and as a
@@ -82,6 +83,9 @@ class Settings:
     pipeline_augment: bool = setting(
         True, "Augment the pipeline's pairs (flip, scale and crop, colour jitter); with "
         "--nopipeline_augment it decodes and resizes only.")
+    pipeline_manifests: tuple[str, ...] = setting(
+        (), "Manifests the pipeline part reads (mixed with equal weights) instead of rendering "
+        "synthetic PNGs: the throughput on your own data; empty: synthetic pairs.")
     pipeline_source_size: str = setting(
         "", "HxW the pipeline's synthetic PNGs are rendered at, resized by the pipeline to each "
         "--sizes size (KITTI's: 375x1242); empty: each --sizes size.")
@@ -129,6 +133,12 @@ def settings_from_flags(flag_values: flags.FlagValues = FLAGS) -> Settings:
     source_size = given.pipeline_source_size.strip()
     if source_size:
         parse_hxw(source_size, "pipeline_source_size")
+    manifests = tuple(m.strip() for m in given.pipeline_manifests if m.strip())
+    missing = [m for m in manifests if not Path(m).is_file()]
+    if missing:
+        raise InputError(f"--pipeline_manifests: no such file {missing[0]}")
+    if manifests and source_size:
+        raise InputError("--pipeline_source_size applies to synthetic PNGs, not to --pipeline_manifests")
     output = Path(given.output)
     if not output.parent.is_dir():
         raise InputError(f"--output: folder {output.parent} does not exist")
@@ -139,6 +149,7 @@ def settings_from_flags(flag_values: flags.FlagValues = FLAGS) -> Settings:
         xla=tuple(XLA[v] for v in _choices("xla", given.xla, tuple(XLA))),
         sizes=sizes,
         pipeline_source_size=source_size,
+        pipeline_manifests=manifests,
         conv_shape=conv_shape,
         output=str(output),
     )

@@ -312,6 +312,7 @@ def pipeline_rate(
     repeats: int,
     augment: bool = True,
     source_size: tuple[int, int] | None = None,
+    manifests: tuple[str, ...] = (),
 ) -> dict:
     """Pairs/s of the tf.data pipeline (`rmd_tf.data.pipeline`) in batches of `pairs` at height x width.
 
@@ -323,15 +324,24 @@ def pipeline_rate(
         augment: whether the pipeline augments (flip, scale and crop, colour jitter).
         source_size: (height, width) the PNGs are rendered at, which the pipeline decodes and
             resizes; None: height x width.
+        manifests: manifest files to read (mixed with equal weights) instead of rendering
+            synthetic pairs; `synthetic_pairs` and `source_size` are then unused.
     """
-    if synthetic_pairs < 1:
-        raise InputError(f"synthetic_pairs must be >= 1, got {synthetic_pairs}")
-    source_height, source_width = source_size or (height, width)
-    with tempfile.TemporaryDirectory() as folder:
-        manifest = write_stereo_dataset(folder, "outdoor", list(range(synthetic_pairs)), source_height, source_width)
-        config = PipelineConfig(height=height, width=width, batch_size=pairs, augment=augment)
-        dataset = make_dataset([manifest], config=config)
-        rates = sorted(pipeline_pairs_per_second(dataset, batches, warmup) for _ in range(repeats))
+    config = PipelineConfig(height=height, width=width, batch_size=pairs, augment=augment)
+
+    def timed(paths: list) -> list[float]:
+        dataset = make_dataset(paths, config=config)
+        return sorted(pipeline_pairs_per_second(dataset, batches, warmup) for _ in range(repeats))
+
+    if manifests:
+        rates, source = timed(list(manifests)), {"manifests": list(manifests), "source_size": "-"}
+    else:
+        if synthetic_pairs < 1:
+            raise InputError(f"synthetic_pairs must be >= 1, got {synthetic_pairs}")
+        source_height, source_width = source_size or (height, width)
+        with tempfile.TemporaryDirectory() as folder:
+            seeds = list(range(synthetic_pairs))
+            rates = timed([write_stereo_dataset(folder, "outdoor", seeds, source_height, source_width)])
+        source = {"source_size": f"{source_height}x{source_width}"}
     return {"rate": statistics.median(rates), "rate_low": rates[0], "rate_high": rates[-1],
-            "unit": "pairs/s", "batches_per_repeat": batches, "augment": augment,
-            "source_size": f"{source_height}x{source_width}"}
+            "unit": "pairs/s", "batches_per_repeat": batches, "augment": augment, **source}

@@ -62,6 +62,8 @@ def config_label(record: dict) -> str:
         if "augment" not in record:  # a failed job: nothing was measured
             return "-"
         label = "augmented" if record["augment"] else "not augmented"
+        if record.get("manifests"):
+            return f"{label}, from {len(record['manifests'])} manifest(s)"
         return label if record["source_size"] == record["size"] else f"{label}, from {record['source_size']} PNGs"
     label = record["precision"]
     return label if record.get("xla") is None else f"{label}, XLA {'on' if record['xla'] else 'off'}"

@@ -31,6 +31,8 @@ import numpy as np
 from absl import logging
 
 from rmd_tf import synthetic
+from rmd_tf.devkits import kitti
+from rmd_tf.devkits.kitti_calibration import CAM_TO_CAM, rectified_rig_calibration_text
 from rmd_tf.errors import RmdError
 from rmd_tf.fileio import write_text_atomic
 
@@ -79,30 +81,6 @@ def _write_png(path: Path, image: np.ndarray) -> None:
         raise RmdError(f"could not write {path}")
 
 
-def _kitti_numbers(values) -> str:
-    return " ".join(f"{v:.9e}" for v in np.ravel(values))
-
-
-def kitti_calibration_text(K: np.ndarray, baseline: float, width: int, height: int) -> str:
-    """calib_cam_to_cam.txt of an ideal rectified rig: P_rect_02 = K [I | 0], P_rect_03 = K [I | (-B, 0, 0)]."""
-    P2 = np.hstack([K, np.zeros((3, 1))])
-    P3 = np.hstack([K, (K @ np.array([-baseline, 0.0, 0.0]))[:, None]])
-    lines = [
-        "calib_time: 01-Jan-2011 00:00:00",
-        f"corner_dist: {_kitti_numbers([0.0])}",
-        f"S_rect_00: {_kitti_numbers([width, height])}",
-        f"R_rect_00: {_kitti_numbers(np.eye(3))}",
-        f"P_rect_00: {_kitti_numbers(P2)}",
-        f"S_rect_02: {_kitti_numbers([width, height])}",
-        f"R_rect_02: {_kitti_numbers(np.eye(3))}",
-        f"P_rect_02: {_kitti_numbers(P2)}",
-        f"S_rect_03: {_kitti_numbers([width, height])}",
-        f"R_rect_03: {_kitti_numbers(np.eye(3))}",
-        f"P_rect_03: {_kitti_numbers(P3)}",
-    ]
-    return "\n".join(lines) + "\n"
-
-
 def write_stereo_rigs(root: Path, size: DataSize, seed: int) -> dict:
     """Renders `size.stereo_pairs` pairs per range into a KITTI raw tree (one drive per range)."""
     datasets = root / "datasets"
@@ -113,17 +91,17 @@ def write_stereo_rigs(root: Path, size: DataSize, seed: int) -> dict:
     _fresh(truth)
     for kind in KINDS:
         date = RIG_DATES[kind]
-        drive = stereo / date / f"{date}_drive_0001_sync"
+        drive = f"{date}/{date}_drive_0001_sync"
         for frame in range(size.stereo_pairs):
             pair = synthetic.render_stereo_pair(kind, seed + frame, size.height, size.width)
             name = f"{frame:010d}"
-            _write_png(drive / "image_02" / "data" / f"{name}.png", pair.image1)
-            _write_png(drive / "image_03" / "data" / f"{name}.png", pair.image2)
+            for camera, image in ((kitti.LEFT_CAMERA, pair.image1), (kitti.RIGHT_CAMERA, pair.image2)):
+                _write_png(stereo / kitti.frame_path(drive, kitti.image_folder(camera), frame, ".png"), image)
             (truth / kind).mkdir(parents=True, exist_ok=True)
             np.save(truth / kind / f"{name}_left.npy", pair.depth1.astype(np.float32))
             np.save(truth / kind / f"{name}_right.npy", pair.depth2.astype(np.float32))
-        calibration = kitti_calibration_text(pair.K, pair.baseline, size.width, size.height)
-        write_text_atomic(stereo / date / "calib_cam_to_cam.txt", calibration)
+        calibration = rectified_rig_calibration_text(pair.K, pair.baseline, size.width, size.height)
+        write_text_atomic(stereo / date / CAM_TO_CAM, calibration)
         logging.info("rendered %d %s stereo pairs", size.stereo_pairs, kind)
     info = {"pairs_per_range": size.stereo_pairs, "rigs": RIG_DATES, "size": [size.height, size.width]}
     _mark_done(stereo, info)

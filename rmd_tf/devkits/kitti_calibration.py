@@ -182,6 +182,36 @@ def read_kitti_stereo(path: str | os.PathLike) -> KittiStereo:
     return kitti_stereo_calibration(read_kitti_calib(path), source=path)
 
 
+def _kitti_numbers(values) -> str:
+    return " ".join(f"{v:.9e}" for v in np.ravel(values))
+
+
+def rectified_rig_calibration_text(K: np.ndarray, baseline: float, width: int, height: int) -> str:
+    """calib_cam_to_cam.txt of an ideal rectified rig: P_rect_02 = K [I | 0], P_rect_03 = K [I | (-B, 0, 0)].
+
+    Args:
+        K: the intrinsics [3, 3] of both rectified cameras.
+        baseline: the distance between the cameras (camera 3 sits at +B along x).
+        width, height: the rectified image size.
+    """
+    P2 = np.hstack([K, np.zeros((3, 1))])
+    P3 = np.hstack([K, (K @ np.array([-baseline, 0.0, 0.0]))[:, None]])
+    lines = [
+        "calib_time: 01-Jan-2011 00:00:00",
+        f"corner_dist: {_kitti_numbers([0.0])}",
+        f"S_rect_00: {_kitti_numbers([width, height])}",
+        f"R_rect_00: {_kitti_numbers(np.eye(3))}",
+        f"P_rect_00: {_kitti_numbers(P2)}",
+        f"S_rect_02: {_kitti_numbers([width, height])}",
+        f"R_rect_02: {_kitti_numbers(np.eye(3))}",
+        f"P_rect_02: {_kitti_numbers(P2)}",
+        f"S_rect_03: {_kitti_numbers([width, height])}",
+        f"R_rect_03: {_kitti_numbers(np.eye(3))}",
+        f"P_rect_03: {_kitti_numbers(P3)}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def read_kitti_velo_to_cam(path: str | os.PathLike) -> np.ndarray:
     """T_cam0_from_velo [4, 4] from `calib_velo_to_cam.txt` (`R:` 9 values row-major, `T:` 3).
 

@@ -91,3 +91,9 @@ def test_a_bad_record_in_a_result_is_refused_with_the_manifest_parsers_message(
 def test_a_result_whose_pairs_are_not_an_array_is_refused(tmp_path):
     with pytest.raises(FormatError, match=r"^r\.json: field 'pairs' must be an array$"):
         runner.SceneResult.from_json({"scene": "a", "pairs": {"scene": "a"}}, "r.json")
+
+
+def test_exit_status_is_1_when_any_scene_failed():
+    done = runner.SceneResult("a")
+    assert runner.exit_status([done, done]) == 0
+    assert runner.exit_status([done, runner.SceneResult("b", "failed", "too few points")]) == 1

@@ -14,7 +14,7 @@ from rmd_tf.errors import InputError
 from rmd_tf.run_dir import RunDir
 from rmd_tf.train.config import TrainConfig, define_flags, differences, from_flags, read_run_config
 
-EXPERIMENTS = Path(__file__).parent.parent / "experiments"
+EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 
 # rmd-train's flags before TrainConfig was nested (name: (type, default)), dumped from that code.
 RMD_TRAIN_FLAGS = {

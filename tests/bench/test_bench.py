@@ -128,6 +128,7 @@ def parsed(*argv) -> flags.FlagValues:
         (["--output=no/such/folder/bench.json"], "does not exist"),
         (["--pipeline_source_size=375by1242"], "--pipeline_source_size"),
         (["--pipeline_source_size=0x1242"], "--pipeline_source_size"),
+        (["--pipeline_manifests=no/such/manifest.json"], "--pipeline_manifests: no such file"),
     ],
 )
 def test_bad_flag_values_are_named(argv, message):
@@ -198,6 +199,20 @@ def test_the_pipeline_part_times_the_real_pipeline_with_and_without_augmentation
     assert not plain["augment"] and plain["source_size"] == "96x160"
     assert report["settings"]["pipeline_augment"] is False
     assert "| not augmented, from 96x160 PNGs | 64x64 | pipeline |" in capsys.readouterr().out
+
+
+def test_the_pipeline_part_times_given_manifests(tmp_path, capsys):
+    from rmd_tf.synthetic import write_stereo_dataset
+
+    manifest = write_stereo_dataset(tmp_path / "data", "indoor", [0, 1], 64, 96)
+    with pytest.raises(InputError, match="synthetic PNGs"):
+        bench.settings_from_flags(parsed(f"--pipeline_manifests={manifest}", "--pipeline_source_size=96x160"))
+    output = tmp_path / "bench.json"
+    argv = [*PIPELINE, "--isolate=false", f"--pipeline_manifests={manifest},{manifest}", f"--output={output}"]
+    assert bench.main(["rmd-bench"], parsed(*argv)) == 0
+    record = pipeline_record(json.loads(output.read_text())["records"])
+    assert record["manifests"] == [str(manifest)] * 2 and record["source_size"] == "-"
+    assert "| augmented, from 2 manifest(s) | 64x64 | pipeline |" in capsys.readouterr().out
 
 
 TINY = [

@@ -5,7 +5,7 @@ synthetic stereo manifest and kill it with real signals at a step drawn at rando
 printed, so a failure can be replayed with the same step).
 
 Every child traces the training step again (about a minute on 2 cores), so the tests that run
-children, or a whole Trainer, are marked slow (`python -m pytest -m slow tests/test_faults_training.py`);
+children, or a whole Trainer, are marked slow (`python -m pytest -m slow tests/faults/test_faults_training.py`);
 the default suite keeps the kill during a save and the unreadable image. The step-level checks
 of bad batches run by default in test_train_step.py.
 """

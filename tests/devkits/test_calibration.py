@@ -264,3 +264,15 @@ def test_mannequin_file_without_url_or_frames(tmp_path, text):
     with pytest.raises(FormatError) as error:
         mannequin.read_mannequin_clip(path)
     assert str(path) in str(error.value)
+
+
+def test_an_ideal_rig_written_by_the_demo_reads_back(tmp_path):
+    K = np.array([[200.0, 0.0, 127.5], [0.0, 210.0, 95.5], [0.0, 0.0, 1.0]])
+    path = tmp_path / kitti_calibration.CAM_TO_CAM
+    path.write_text(kitti_calibration.rectified_rig_calibration_text(K, 0.54, 256, 192))
+    stereo = kitti_calibration.read_kitti_stereo(path)
+    np.testing.assert_allclose(stereo.K_left, K, rtol=1e-8)
+    np.testing.assert_allclose(stereo.K_right, K, rtol=1e-8)
+    assert stereo.baseline == pytest.approx(0.54, rel=1e-8)
+    np.testing.assert_allclose(stereo.T_right_from_left[:3, 3], [-0.54, 0.0, 0.0], atol=1e-9)
+    assert stereo.image_size == (256, 192)
