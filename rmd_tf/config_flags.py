@@ -124,6 +124,7 @@ def define_flags(
     flag_values: flags.FlagValues = flags.FLAGS,
     only: typing.Iterable[str] | None = None,
     skip_defined: bool = False,
+    notes: Mapping[str, str] | None = None,
 ) -> None:
     """Defines one absl flag per leaf of `config` (a class: its defaults; an instance: its values).
 
@@ -132,12 +133,16 @@ def define_flags(
         flag_values: where to define them.
         only: define just these flat names (a tool that uses part of a config).
         skip_defined: leave flags that already exist alone (several apps sharing one group).
+        notes: flat name -> a sentence appended to that flag's help (why a tool's default
+            differs from the field's, say).
     """
     by_name = _leaves_by_name(config)
     names = list(by_name) if only is None else _known(config, only)
+    notes = dict(notes or {})
+    _known(config, notes)
     for name in names:
         if not (skip_defined and name in flag_values):
-            _define(by_name[name], flag_values)
+            _define(by_name[name], flag_values, notes.get(name))
 
 
 def _known(config: Any, names: typing.Iterable[str]) -> list[str]:
@@ -149,8 +154,10 @@ def _known(config: Any, names: typing.Iterable[str]) -> list[str]:
     return names
 
 
-def _define(leaf: Leaf, flag_values: flags.FlagValues) -> None:
+def _define(leaf: Leaf, flag_values: flags.FlagValues, note: str | None = None) -> None:
     metadata, default, text = leaf.field.metadata, leaf.default, _help(leaf)
+    if note:
+        text = f"{text} {note}"
     bounds = {key: metadata.get(key) for key in ("lower_bound", "upper_bound") if metadata.get(key) is not None}
     if metadata.get("choices"):
         flags.DEFINE_enum(leaf.name, default, list(metadata["choices"]), text, flag_values=flag_values)

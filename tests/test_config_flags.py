@@ -122,3 +122,11 @@ class Clash:
 def test_two_settings_with_one_name_are_refused():
     with pytest.raises(ValueError, match="views.*data.views"):
         define_flags(Clash, flags.FlagValues())
+
+
+def test_notes_extend_a_flags_help_and_name_real_settings():
+    values = flags.FlagValues()
+    define_flags(Outer, values, only=["rate"], notes={"rate": "Here it is 1."})
+    assert values["rate"].help == "Rate. Here it is 1."
+    with pytest.raises(KeyError, match="nonsense"):
+        define_flags(Outer, flags.FlagValues(), notes={"nonsense": "x"})

@@ -78,13 +78,21 @@ DEMO_TRAINING = config_flags.override(TrainConfig(), **DEMO_OVERRIDES)
 # rmd-train's flags the demo has as well (--minutes is its --max_minutes).
 TRAINING_FLAGS = ("max_steps", "height", "width", "batch_size", "learning_rate", "encoder_weights", "precision",
                   "seed", "bn_recalibration_batches")
+# What the demo's help adds to rmd-train's for the flags whose meaning or default differs here.
+TRAINING_NOTES = {
+    "learning_rate": "The demo's 1e-3: the paper's 1e-4 is for 25 epochs from ImageNet weights; a short run "
+                     "from scratch learns faster.",
+    "encoder_weights": "The demo's none: ImageNet weights need a download; a local .h5/.keras file works "
+                       "(see the README for getting them onto an offline machine).",
+    "seed": "In the demo it seeds the rendered scenes too.",
+}
 
 
 def define_flags() -> None:
     flags.DEFINE_string("workspace", "rmd_demo", "Workspace folder (created; a rerun continues in it).")
     flags.DEFINE_float("minutes", DEMO_TRAINING.schedule.max_minutes,
                        "Training time limit in minutes (0: until --max_steps).")
-    config_flags.define_flags(DEMO_TRAINING, only=TRAINING_FLAGS)
+    config_flags.define_flags(DEMO_TRAINING, only=TRAINING_FLAGS, notes=TRAINING_NOTES)
     flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per depth range.")
     flags.DEFINE_integer("sequences", 3, "Moving-camera sequences per depth range.")
     flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.")
