@@ -29,6 +29,7 @@ setup(
         "opencv-python-headless>=4.8",
         "pycolmap>=4.2,<4.3",
         "scikit-image>=0.22",
+        "pillow>=10",  # image sizes from the header (rmd_tf.image_io.header_size)
         "scipy>=1.11",  # MATLAB v5 files (Make3D, NYU splits)
         "h5py>=3.9",  # MATLAB v7.3 files (the NYUv2 labeled set)
         "tensorboard>=2.21",  # tf.summary needs it; tensorflow-cpu does not bring it

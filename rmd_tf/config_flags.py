@@ -18,7 +18,9 @@ Field metadata understood here (set with `setting`):
     help:      the flag's help text; a field without help gets no flag (internal settings).
     choices:   an enum flag.
     item_type: the type of a list flag's items (default str).
-    lower_bound / upper_bound: bounds of a numeric flag, checked when the flags are parsed.
+    lower_bound / upper_bound: inclusive bounds of a numeric flag, checked when the flags are parsed.
+    above / below: strict bounds (a learning rate > 0, a beta < 1), checked when parsed.
+    validator: (predicate, message): any other check of the parsed value (a multiple of 32).
     keyed:     a dict field of floats that becomes one flag per key: `keyed` is the flag-name
                pattern ("{}_weight") and `key_help` maps each key to its help.
 """
@@ -47,10 +49,14 @@ def setting(
     item_type: type | None = None,
     lower_bound: float | None = None,
     upper_bound: float | None = None,
+    above: float | None = None,
+    below: float | None = None,
+    validator: tuple[Callable[[Any], bool], str] | None = None,
 ) -> Any:
     """A dataclass field whose metadata makes it a flag (see the module docstring)."""
     metadata = {"help": help, "choices": tuple(choices) if choices else None, "item_type": item_type,
-                "lower_bound": lower_bound, "upper_bound": upper_bound}
+                "lower_bound": lower_bound, "upper_bound": upper_bound, "above": above, "below": below,
+                "validator": validator}
     if default_factory is not None:
         return dataclasses.field(default_factory=default_factory, metadata=metadata)
     return dataclasses.field(default=default, metadata=metadata)
@@ -125,6 +131,7 @@ def define_flags(
     only: typing.Iterable[str] | None = None,
     skip_defined: bool = False,
     notes: Mapping[str, str] | None = None,
+    checks: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> None:
     """Defines one absl flag per leaf of `config` (a class: its defaults; an instance: its values).
 
@@ -135,14 +142,17 @@ def define_flags(
         skip_defined: leave flags that already exist alone (several apps sharing one group).
         notes: flat name -> a sentence appended to that flag's help (why a tool's default
             differs from the field's, say).
+        checks: flat name -> range metadata (`lower_bound`, `upper_bound`, `above`, `below`,
+            `validator`) added to that field's, for fields whose own module states no range.
     """
     by_name = _leaves_by_name(config)
     names = list(by_name) if only is None else _known(config, only)
-    notes = dict(notes or {})
+    notes, checks = dict(notes or {}), dict(checks or {})
     _known(config, notes)
+    _known(config, checks)
     for name in names:
         if not (skip_defined and name in flag_values):
-            _define(by_name[name], flag_values, notes.get(name))
+            _define(by_name[name], flag_values, notes.get(name), checks.get(name, {}))
 
 
 def _known(config: Any, names: typing.Iterable[str]) -> list[str]:
@@ -154,8 +164,10 @@ def _known(config: Any, names: typing.Iterable[str]) -> list[str]:
     return names
 
 
-def _define(leaf: Leaf, flag_values: flags.FlagValues, note: str | None = None) -> None:
-    metadata, default, text = leaf.field.metadata, leaf.default, _help(leaf)
+def _define(
+    leaf: Leaf, flag_values: flags.FlagValues, note: str | None = None, checks: Mapping[str, Any] | None = None
+) -> None:
+    metadata, default, text = {**leaf.field.metadata, **(checks or {})}, leaf.default, _help(leaf)
     if note:
         text = f"{text} {note}"
     bounds = {key: metadata.get(key) for key in ("lower_bound", "upper_bound") if metadata.get(key) is not None}
@@ -171,6 +183,22 @@ def _define(leaf: Leaf, flag_values: flags.FlagValues, note: str | None = None) 
         flags.DEFINE_list(leaf.name, [str(v) for v in default], text, flag_values=flag_values)
     else:
         flags.DEFINE_string(leaf.name, default, text, flag_values=flag_values)
+    for predicate, message in _validators(metadata):
+        flags.register_validator(leaf.name, predicate, f"must be {message}", flag_values=flag_values)
+
+
+def _validators(metadata: Mapping[str, Any]) -> list[tuple[Callable[[Any], bool], str]]:
+    """The strict bounds and the free check of a field, as (predicate, what the value must be)."""
+    checks = []
+    if metadata.get("above") is not None:
+        above = metadata["above"]
+        checks.append((lambda value: value > above, f"> {above:g}"))
+    if metadata.get("below") is not None:
+        below = metadata["below"]
+        checks.append((lambda value: value < below, f"< {below:g}"))
+    if metadata.get("validator") is not None:
+        checks.append(metadata["validator"])
+    return checks
 
 
 def _converted(leaf: Leaf, value: Any) -> Any:

@@ -6,8 +6,26 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from rmd_tf.errors import FormatError
+
+
+def header_size(path: str | Path) -> tuple[int, int] | None:
+    """(width, height) of an image file read from its header, without decoding the pixels.
+
+    Returns None when the header cannot be read (missing, empty or not an image file); decoding
+    then names the file.
+    """
+    limit = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None  # Pillow's own size check would raise before telling the size
+    try:
+        with Image.open(path) as image:  # lazy: reads the header only
+            return image.size
+    except Exception:  # Pillow raises several types (OSError, SyntaxError, struct.error) for a bad header
+        return None
+    finally:
+        Image.MAX_IMAGE_PIXELS = limit
 
 
 def read_rgb(path: str | Path) -> np.ndarray:

@@ -4,18 +4,28 @@
     rmd-predict --model=workspace/runs/kitti --input=clip.mp4 --output_dir=depth/ --median_depth=4.2
 
 --model is a SavedModel from rmd-export or a training run folder. For each
-image <stem> it writes <stem>.npy (float32 depth [H, W]) and <stem>.png (the
-input beside the colour-mapped depth, near = bright). Depth is relative
-(exp(D_rel)) unless --median_depth (μ) or --sparse_depth_file (a .npy of
-sparse depth samples, 0 = none; μ is their median) gives the scale.
-A file that cannot be read is reported and skipped; the exit status is then 1.
+image <name> (file name with its extension, so a.png and a.jpg never collide)
+it writes <name>.npy (float32 depth [H, W]) and <name>.png (the input beside
+the colour-mapped depth, near = bright); a video's frames are <video
+name>.<frame index>. Depth is relative (exp(D_rel)) unless --median_depth (μ)
+or --sparse_depth_file (a .npy of sparse depth samples, 0 = none; μ is their
+median) gives the scale.
+
+Flags, the output folder (never the input folder, inside it, or one holding an
+input), image sizes (--max_image_pixels, from the header) and the sparse-depth
+files are checked before the model loads: exit 2, nothing written. A file of a
+folder that cannot be read or is too large (or whose sparse depth does not fit)
+is reported and skipped; the exit status is then 1.
 """
 
 from __future__ import annotations
 
 import io
+import math
 import sys
+import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -27,22 +37,47 @@ from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import IMAGE_SUFFIXES, image_files, is_video, video_frames
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_bytes_atomic
+from rmd_tf.image_io import header_size
 from rmd_tf.run_dir import FLAGS_FILE, RunDir
 
 FLAGS = flags.FLAGS
+PROGRESS_SECONDS = 5.0
 
 
 def define_flags() -> None:
     flags.DEFINE_string("model", None, "SavedModel folder (rmd-export) or training run folder.")
     flags.DEFINE_string("input", None, "An image, a folder of images, or a video file.")
-    flags.DEFINE_string("output_dir", None, "Where <stem>.npy and <stem>.png are written.")
+    flags.DEFINE_string("output_dir", None,
+                        "Where <name>.npy and <name>.png are written; not the input folder, nor inside it.")
     flags.DEFINE_integer("batch_size", 4, "Images per inference batch (same-size images are batched).")
-    flags.DEFINE_float("median_depth", 0.0, "μ: scale the depth to real units (0: relative depth).")
+    flags.DEFINE_float("median_depth", None,
+                       "μ (finite, > 0): scale the depth to real units (unset: relative depth).")
     flags.DEFINE_string("sparse_depth_file", "",
-                        "A .npy [H, W] of sparse depth samples (0 = none) for a single image, or a folder "
-                        "of <stem>.npy files; μ = their median.")
+                        "A .npy [H, W] of sparse depth samples (0 = none) for every image, or a folder "
+                        "of <stem>.npy files (frame_<index>.npy for a video); μ = their median.")
     flags.DEFINE_float("video_fps", 0.0, "Frames per second taken from a video (0: every frame).")
+    flags.DEFINE_integer("max_image_pixels", 100_000_000,
+                         "Larger images (width x height, read from the header) are refused before decoding.")
     flags.mark_flags_as_required(["model", "input", "output_dir"])
+
+
+def check_median_depth(mu: float | None) -> None:
+    """Raises InputError unless μ is None (relative depth) or a finite number > 0."""
+    if mu is not None and not (math.isfinite(mu) and mu > 0):
+        raise InputError(f"--median_depth={mu}: μ must be a finite number > 0 (leave it unset for relative depth)")
+
+
+def check_flags(argv) -> None:
+    """Raises InputError for a flag value that cannot work, before anything runs."""
+    if len(argv) > 1:
+        raise InputError(f"unexpected arguments: {argv[1:]}")
+    check_median_depth(FLAGS.median_depth)
+    if FLAGS.batch_size < 1:
+        raise InputError(f"--batch_size={FLAGS.batch_size}: must be >= 1")
+    if FLAGS.max_image_pixels < 1:
+        raise InputError(f"--max_image_pixels={FLAGS.max_image_pixels}: must be >= 1")
+    if not (math.isfinite(FLAGS.video_fps) and FLAGS.video_fps >= 0):
+        raise InputError(f"--video_fps={FLAGS.video_fps}: must be a finite number >= 0")
 
 
 def load_predictor(path: str | Path, checkpoint: str | None = None):
@@ -75,12 +110,26 @@ def check_predictor(module) -> None:
             raise FormatError(f"the model has no {name} signature: not an rmd-export SavedModel")
 
 
+def size_problem(path: Path) -> str:
+    """Why an image or video is too large to decode ("" when it is not), from its header."""
+    if is_video(path):
+        capture = cv2.VideoCapture(str(path))
+        size = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        capture.release()
+    else:
+        size = header_size(path)
+    if size is None or size[0] * size[1] <= FLAGS.max_image_pixels:
+        return ""
+    return (f"{path}: {size[0]}x{size[1]} pixels ({size[0] * size[1] / 1e6:.0f} MP) is over "
+            f"--max_image_pixels={FLAGS.max_image_pixels}")
+
+
 def input_files(source: Path) -> list[Path]:
     """The image files to predict (a video is [source]); checked before the model loads.
 
     Raises:
-        FormatError: the input does not exist, is a folder without images, or is a video
-            whose first frame cannot be read.
+        FormatError: the input does not exist, is a folder without images, is an image or a video
+            over --max_image_pixels, or is a video whose first frame cannot be read.
     """
     if source.is_dir():
         files = image_files(source)
@@ -88,31 +137,110 @@ def input_files(source: Path) -> list[Path]:
             raise FormatError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)})")
         return files
     if source.is_file():
+        if problem := size_problem(source):
+            raise FormatError(problem)
         if is_video(source):
             next(video_frames(source, 0.0), None)  # raises FormatError for an unreadable video
         return [source]
     raise FormatError(f"{source}: no such image, folder or video")
 
 
-def input_images(source: Path) -> Iterator[tuple[str, np.ndarray | None, str]]:
-    """(stem, RGB uint8 image or None, error) for every input image or video frame."""
+def check_output_dir(output_dir: Path, source: Path, files: list[Path]) -> None:
+    """Refuses an output folder where the outputs would replace or mix with the inputs.
+
+    The visualisations are .png files: in the input folder they could overwrite an input and a
+    rerun would read them as inputs.
+
+    Raises:
+        InputError: `output_dir` is a file, the input folder, inside it, or holds an input file.
+    """
+    if output_dir.exists() and not output_dir.is_dir():
+        raise InputError(f"--output_dir={output_dir}: exists and is not a folder")
+    out = output_dir.resolve()
+    if source.is_dir() and out.is_relative_to(source.resolve()):
+        where = "is the input folder" if out == source.resolve() else "is inside the input folder"
+        raise InputError(f"--output_dir={output_dir} {where} {source}: choose a folder apart from the inputs")
+    for path in files:
+        if out in (path.absolute().parent.resolve(), path.resolve().parent):
+            raise InputError(f"--output_dir={output_dir} holds the input {path}: "
+                             "choose a folder apart from the inputs")
+
+
+def sparse_depth_keys(source: Path, files: list[Path]) -> list[str]:
+    """The file stems looked up in a sparse-depth folder, one per image or video frame."""
+    if is_video(source):
+        return [f"frame_{index:06d}" for index, _ in video_frames(source, FLAGS.video_fps)]
+    return [path.stem for path in files]
+
+
+def check_sparse_depth_folder(source: Path, files: list[Path]) -> None:
+    """Raises FormatError when --sparse_depth_file is missing, or is a folder lacking an input's file."""
+    if not FLAGS.sparse_depth_file:
+        return
+    folder = Path(FLAGS.sparse_depth_file)
+    if not folder.exists():
+        raise FormatError(f"{folder}: no such sparse-depth file or folder")
+    if not folder.is_dir():
+        return
+    keys = sparse_depth_keys(source, files)
+    shared = sorted({key for key in keys if keys.count(key) > 1})
+    if shared:
+        raise FormatError(f"{folder}: inputs share the stem(s) {', '.join(shared)}: whose <stem>.npy is which "
+                          "is ambiguous; rename them")
+    missing = [key for key in keys if not (folder / f"{key}.npy").is_file()]
+    if missing:
+        listed = ", ".join(f"{key}.npy" for key in missing[:10]) + (", ..." if len(missing) > 10 else "")
+        raise FormatError(f"{folder}: no sparse depth for {len(missing)} of {len(keys)} input(s): {listed}")
+
+
+@dataclass
+class Frame:
+    """One image to predict: its output name, its sparse-depth stem, and the pixels or why not."""
+
+    name: str  # outputs are <name>.npy and <name>.png
+    key: str
+    image: np.ndarray | None  # RGB uint8 [H, W, 3]
+    error: str = ""
+
+
+def input_images(source: Path) -> Iterator[Frame]:
+    """Every input image or video frame; one that cannot be read or is too large has an error."""
     if is_video(source):
         for index, frame in video_frames(source, FLAGS.video_fps):
-            yield f"frame_{index:06d}", cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), ""
+            rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+            yield Frame(f"{source.name}.{index:06d}", f"frame_{index:06d}", rgb)
         return
     for path in input_files(source):
+        if problem := size_problem(path):
+            yield Frame(path.name, path.stem, None, problem)
+            continue
         image = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.stat().st_size else None
         if image is None:
-            yield path.stem, None, f"{path}: not a readable image"
+            yield Frame(path.name, path.stem, None, f"{path}: not a readable image")
         else:
-            yield path.stem, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), ""
+            yield Frame(path.name, path.stem, cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
-def sparse_depth_for(stem: str, shape: tuple[int, int]) -> np.ndarray | None:
+def video_frame_count(source: Path) -> int:
+    """About how many frames `video_frames(source, --video_fps)` yields (the container's count)."""
+    capture = cv2.VideoCapture(str(source))
+    count, native = capture.get(cv2.CAP_PROP_FRAME_COUNT), capture.get(cv2.CAP_PROP_FPS)
+    capture.release()
+    fps = FLAGS.video_fps
+    step = max(1, round(native / fps)) if fps > 0 and native > 0 else 1
+    return math.ceil(max(count, 0) / step)
+
+
+def sparse_depth_for(key: str, shape: tuple[int, int]) -> np.ndarray | None:
+    """The sparse depth samples [H, W] of one image, or None without --sparse_depth_file.
+
+    Raises:
+        FormatError: the file does not read, has another shape, or no positive sample.
+    """
     if not FLAGS.sparse_depth_file:
         return None
     path = Path(FLAGS.sparse_depth_file)
-    path = path / f"{stem}.npy" if path.is_dir() else path
+    path = path / f"{key}.npy" if path.is_dir() else path
     try:
         samples = np.load(path).astype(np.float32)
     except (OSError, ValueError) as error:
@@ -124,14 +252,13 @@ def sparse_depth_for(stem: str, shape: tuple[int, int]) -> np.ndarray | None:
     return samples
 
 
-def predict_batch(module, images: np.ndarray, stems: list[str]) -> np.ndarray:
-    """Depth [B, H, W] of a batch of same-size RGB uint8 images."""
+def predict_batch(module, images: np.ndarray, sparse: list[np.ndarray | None]) -> np.ndarray:
+    """Depth [B, H, W] of a batch of same-size RGB uint8 images (and their sparse depth or None)."""
     floats = tf.constant(images.astype(np.float32) / 255.0)
-    sparse = [sparse_depth_for(stem, images.shape[1:3]) for stem in stems]
     if sparse[0] is not None:
         out = module.with_sparse_depth(floats, tf.constant(np.stack(sparse)))["depth"]
-    elif FLAGS.median_depth > 0:
-        out = module.with_median_depth(floats, tf.fill([len(stems)], float(FLAGS.median_depth)))["depth"]
+    elif FLAGS.median_depth is not None:
+        out = module.with_median_depth(floats, tf.fill([len(sparse)], float(FLAGS.median_depth)))["depth"]
     else:
         out = module.serve_float(floats)["relative_depth"]
     return out.numpy()[..., 0]
@@ -145,49 +272,89 @@ def colour_depth(depth: np.ndarray) -> np.ndarray:
     return cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
 
 
-def write_outputs(output_dir: Path, stem: str, image: np.ndarray, depth: np.ndarray) -> None:
+def write_outputs(output_dir: Path, name: str, image: np.ndarray, depth: np.ndarray) -> None:
+    """Writes <name>.npy and <name>.png atomically.
+
+    Raises:
+        FormatError: naming the folder when a file cannot be written (full disk, permissions).
+    """
     buffer = io.BytesIO()
     np.save(buffer, depth.astype(np.float32))
-    write_bytes_atomic(output_dir / f"{stem}.npy", buffer.getvalue())
     side_by_side = np.concatenate([cv2.cvtColor(image, cv2.COLOR_RGB2BGR), colour_depth(depth)], axis=1)
     ok, png = cv2.imencode(".png", side_by_side)
     if not ok:
-        raise FormatError(f"cannot encode {stem}.png")
-    write_bytes_atomic(output_dir / f"{stem}.png", png.tobytes())
+        raise FormatError(f"cannot encode {name}.png")
+    try:
+        output_dir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
+        write_bytes_atomic(output_dir / f"{name}.npy", buffer.getvalue())
+        write_bytes_atomic(output_dir / f"{name}.png", png.tobytes())
+    except OSError as error:
+        raise FormatError(f"{output_dir}: cannot write the outputs of {name}: {error}") from error
+
+
+def duration(seconds: float) -> str:
+    minutes, seconds = divmod(round(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes:02d} min" if hours else f"{minutes} min {seconds:02d} s" if minutes else f"{seconds} s"
+
+
+class Progress:
+    """Prints `done/total, time per image, time left` after the first batch, then every PROGRESS_SECONDS."""
+
+    def __init__(self, total: int, estimated: bool):
+        self.total, self.estimated = total, estimated
+        self.start, self.last = time.monotonic(), -math.inf
+
+    def update(self, done: int, failed: int) -> None:
+        now = time.monotonic()
+        if now - self.last < PROGRESS_SECONDS:
+            return
+        self.last = now
+        per_image = (now - self.start) / max(done + failed, 1)
+        left = max(self.total - done - failed, 0) * per_image
+        about = "about " if self.estimated else ""
+        print(f"{done + failed}/{about}{self.total} images ({failed} failed), {per_image:.2f} s/image, "
+              f"about {duration(left)} left", flush=True)
 
 
 def main(argv) -> int:
-    if len(argv) > 1:
-        raise InputError(f"unexpected arguments: {argv[1:]}")
-    if FLAGS.median_depth < 0:
-        raise InputError("--median_depth must be > 0 (or 0 for relative depth)")
-    input_files(Path(FLAGS.input))  # a wrong input fails before the (slow) model load
+    check_flags(argv)
+    source, output_dir = Path(FLAGS.input), Path(FLAGS.output_dir)
+    files = input_files(source)  # a wrong input fails before the (slow) model load
+    check_output_dir(output_dir, source, files)
+    check_sparse_depth_folder(source, files)
     module = load_predictor(FLAGS.model)
     check_predictor(module)
-    output_dir = Path(FLAGS.output_dir)
+    video = is_video(source)
+    progress = Progress(video_frame_count(source) if video else len(files), estimated=video)
     done, failed, pending = 0, [], []
 
     def flush():
         nonlocal done
         if pending:
-            output_dir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
-            depths = predict_batch(module, np.stack([p[1] for p in pending]), [p[0] for p in pending])
-            for (stem, image), depth in zip(pending, depths):
-                write_outputs(output_dir, stem, image, depth)
+            depths = predict_batch(module, np.stack([f.image for f, _ in pending]), [s for _, s in pending])
+            for (frame, _), depth in zip(pending, depths):
+                write_outputs(output_dir, frame.name, frame.image, depth)
             done += len(pending)
-            logging.info("%d image(s) done", done)
             pending.clear()
+            progress.update(done, len(failed))
 
-    for stem, image, error in input_images(Path(FLAGS.input)):
-        if image is None:
-            logging.error("skipped %s", error)
-            failed.append(error)
+    for frame in input_images(source):
+        if frame.image is not None:
+            try:
+                sparse = sparse_depth_for(frame.key, frame.image.shape[:2])
+            except FormatError as error:
+                frame.error = str(error)
+        if frame.error:
+            logging.error("skipped %s", frame.error)
+            failed.append(frame.error)
             continue
-        if pending and (image.shape != pending[0][1].shape or len(pending) >= FLAGS.batch_size):
+        if pending and (frame.image.shape != pending[0][0].image.shape or len(pending) >= FLAGS.batch_size):
             flush()
-        pending.append((stem, image))
+        pending.append((frame, sparse))
     flush()
-    print(f"{done} image(s) written to {output_dir}, {len(failed)} failed")
+    elapsed = duration(time.monotonic() - progress.start)
+    print(f"{done} image(s) written to {output_dir}, {len(failed)} failed, in {elapsed}")
     for error in failed:
         print(f"failed: {error}", file=sys.stderr)
     return 1 if failed or not done else 0

@@ -130,3 +130,32 @@ def test_notes_extend_a_flags_help_and_name_real_settings():
     assert values["rate"].help == "Rate. Here it is 1."
     with pytest.raises(KeyError, match="nonsense"):
         define_flags(Outer, flags.FlagValues(), notes={"nonsense": "x"})
+
+
+@dataclasses.dataclass(frozen=True)
+class Ranged:
+    rate: float = setting(1e-3, "Rate.", above=0.0)
+    beta: float = setting(0.9, "Beta.", lower_bound=0.0, below=1.0)
+    size: int = setting(64, "Size.", validator=(lambda value: value % 32 == 0, "a multiple of 32"))
+    count: int = setting(3, "Count.")
+
+
+@pytest.mark.parametrize("argv, message", [
+    ("--rate=0", "flag --rate=0.0: must be > 0"),
+    ("--rate=-1", "flag --rate=-1.0: must be > 0"),
+    ("--beta=1", "flag --beta=1.0: must be < 1"),
+    ("--beta=-0.5", "flag --beta=-0.5: -0.5 is not"),
+    ("--size=48", "flag --size=48: must be a multiple of 32"),
+    ("--count=0", "flag --count=0: 0 is not a positive integer"),
+])
+def test_strict_bounds_validators_and_extra_checks_refuse_nonsense_when_parsed(argv, message):
+    values = flags.FlagValues()
+    define_flags(Ranged, values, checks={"count": {"lower_bound": 1}})
+    with pytest.raises(flags.IllegalFlagValueError, match=message):
+        values(["prog", argv])
+    fine = flags.FlagValues()
+    define_flags(Ranged, fine, checks={"count": {"lower_bound": 1}})
+    fine(["prog", "--rate=1e-9", "--beta=0", "--size=96", "--count=1"])
+    assert from_flags(Ranged, fine) == Ranged(rate=1e-9, beta=0.0, size=96, count=1)
+    with pytest.raises(KeyError, match="nonsense"):
+        define_flags(Ranged, flags.FlagValues(), checks={"nonsense": {"lower_bound": 1}})

@@ -50,8 +50,9 @@ def rotation_problem(rotation: np.ndarray) -> str | None:
         'rotation is not orthonormal (...)' when max |R^T R - I| > ROTATION_TOLERANCE,
         'rotation is a reflection (det R < 0)', or None.
     """
-    error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
-    if error > ROTATION_TOLERANCE:
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf or nan, refused below
+        error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
+    if not error <= ROTATION_TOLERANCE:  # also catches nan
         return f"rotation is not orthonormal (max |R^T R - I| = {error:.3g})"
     if np.linalg.det(rotation) < 0:
         return "rotation is a reflection (det R < 0)"

@@ -130,11 +130,16 @@ def total_steps(config: TrainConfig) -> int:
     return schedule.epochs * max(1, math.ceil(pairs_per_epoch(config.data) / config.data.pipeline.batch_size))
 
 
-def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:
-    """The mixed, augmented pair batches, starting `skip_pairs` into the stream."""
+def check_manifests_exist(config: DataConfig) -> None:
+    """Refuses a manifest path that names no file (InputError naming it)."""
     for path in config.manifests:
         if not os.path.isfile(path):
             raise InputError(f"manifest {path} does not exist")
+
+
+def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:
+    """The mixed, augmented pair batches, starting `skip_pairs` into the stream."""
+    check_manifests_exist(config)
     logging.info("data: %s, weights %s", config.manifests, config.manifest_weights or "equal")
     return make_dataset(
         config.manifests,

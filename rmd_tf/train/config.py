@@ -19,19 +19,27 @@ Mannequin scene.
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
-from absl import flags
+from absl import flags, logging
 
 from rmd_tf import config_flags
 from rmd_tf.config_flags import setting
-from rmd_tf.data.pipeline import PipelineConfig
-from rmd_tf.losses import LossConfig
+from rmd_tf.data.pipeline import SIZE_MULTIPLE, PipelineConfig
+from rmd_tf.losses import TERMS, LossConfig
 from rmd_tf.run_dir import RunDir
 
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 STRATEGIES = ("default", "mirrored", "multi_worker", "tpu")
+# Relative DepthNet's outputs: scales 1, 1/2, 1/4, 1/8.
+MAX_SCALES = 4
+
+
+def _multiple_of_size(value: int) -> bool:
+    return value % SIZE_MULTIPLE == 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +54,8 @@ class DataConfig:
         help="Mixing weight of each manifest (default: equal), e.g. 1,1 for MC+KITTI balanced.",
     )
     views_per_scene: int = setting(
-        40, "Pairs drawn per scene and epoch for moving-camera data sets (paper: 40 per MC scene)."
+        40, "Pairs drawn per scene and epoch for moving-camera data sets (paper: 40 per MC scene).",
+        lower_bound=1,
     )
     views_per_scene_datasets: list = setting(
         default_factory=lambda: ["mannequin", "sfm"],
@@ -62,22 +71,25 @@ class DataConfig:
 class OptimizerConfig:
     """Adam with the paper's polynomial learning-rate decay."""
 
-    learning_rate: float = setting(1e-4, "Initial Adam learning rate (paper: 1e-4).")
-    lr_power: float = setting(0.9, "Power of the polynomial decay lr (1 - it / max_it)^power (paper: 0.9).")
-    adam_beta1: float = setting(0.9, "Adam beta1.")
-    adam_beta2: float = setting(0.999, "Adam beta2.")
-    adam_epsilon: float = setting(1e-7, "Adam epsilon.")
+    learning_rate: float = setting(1e-4, "Initial Adam learning rate (paper: 1e-4).", above=0.0)
+    lr_power: float = setting(
+        0.9, "Power of the polynomial decay lr (1 - it / max_it)^power (paper: 0.9).", lower_bound=0.0
+    )
+    adam_beta1: float = setting(0.9, "Adam beta1.", lower_bound=0.0, below=1.0)
+    adam_beta2: float = setting(0.999, "Adam beta2.", lower_bound=0.0, below=1.0)
+    adam_epsilon: float = setting(1e-7, "Adam epsilon.", above=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class ScheduleConfig:
     """How long a run trains."""
 
-    epochs: int = setting(25, "Epochs, used when --max_steps is 0 (paper: 25).")
-    max_steps: int = setting(0, "Training steps; 0 derives them from --epochs and the data size.")
+    epochs: int = setting(25, "Epochs, used when --max_steps is 0 (paper: 25).", lower_bound=1)
+    max_steps: int = setting(0, "Training steps; 0 derives them from --epochs and the data size.", lower_bound=0)
     max_minutes: float = setting(
         0.0, "Stop with a checkpoint after this many minutes of stepping in this process (0: no "
              "limit); the learning-rate schedule still runs to --max_steps, and a rerun resumes.",
+        lower_bound=0.0,
     )
 
 
@@ -107,7 +119,7 @@ class RuntimeConfig:
         default_factory=list, help="Devices for --strategy=mirrored (default: all GPUs, else the CPU)."
     )
     logical_cpu_devices: int = setting(
-        0, "Split the CPU into this many logical devices (to try distribution on one machine)."
+        0, "Split the CPU into this many logical devices (to try distribution on one machine).", lower_bound=0
     )
     tpu: str = setting("", "TPU name or address for --strategy=tpu.")
 
@@ -119,17 +131,18 @@ class RunConfig:
     model_dir: str = setting(
         "", "Run folder: checkpoints, flags.json, TensorBoard logs. Rerunning the same command resumes."
     )
-    checkpoint_every_steps: int = setting(500, "Steps between checkpoints.")
-    keep_checkpoints: int = setting(3, "Checkpoints kept.")
-    summary_every_steps: int = setting(50, "Steps between TensorBoard scalar summaries.")
-    image_summary_every_steps: int = setting(1000, "Steps between TensorBoard image summaries.")
-    log_every_seconds: float = setting(10.0, "Seconds between console progress lines.")
+    checkpoint_every_steps: int = setting(500, "Steps between checkpoints.", lower_bound=1)
+    keep_checkpoints: int = setting(3, "Checkpoints kept.", lower_bound=1)
+    summary_every_steps: int = setting(50, "Steps between TensorBoard scalar summaries.", lower_bound=1)
+    image_summary_every_steps: int = setting(1000, "Steps between TensorBoard image summaries.", lower_bound=1)
+    log_every_seconds: float = setting(10.0, "Seconds between console progress lines.", lower_bound=0.0)
     max_consecutive_nonfinite: int = setting(
-        20, "Stop after this many consecutive steps with a non-finite loss or gradient."
+        20, "Stop after this many consecutive steps with a non-finite loss or gradient.", lower_bound=1
     )
     bn_recalibration_batches: int = setting(
         50, "At the end of training, recompute batch-norm statistics for the final weights "
             "over this many un-augmented batches (0: keep the moving averages).",
+        lower_bound=0,
     )
 
 
@@ -145,9 +158,21 @@ class TrainConfig:
     run: RunConfig = dataclasses.field(default_factory=RunConfig)
 
 
+# The ranges of the settings whose fields (PipelineConfig, LossConfig) state none; checked when
+# the flags are parsed, so nonsense is refused with one line before anything is built.
+RANGES = {
+    "height": {"lower_bound": SIZE_MULTIPLE, "validator": (_multiple_of_size, f"a multiple of {SIZE_MULTIPLE}")},
+    "width": {"lower_bound": SIZE_MULTIPLE, "validator": (_multiple_of_size, f"a multiple of {SIZE_MULTIPLE}")},
+    "batch_size": {"lower_bound": 1},
+    "num_scales": {"lower_bound": 1, "upper_bound": MAX_SCALES},
+    "smoothness_c": {"lower_bound": 0.0},
+    **{f"{name}_weight": {"lower_bound": 0.0} for name in TERMS},
+}
+
+
 def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
-    """Defines one flag per TrainConfig setting, with the paper's defaults."""
-    config_flags.define_flags(TrainConfig, flag_values)
+    """Defines one flag per TrainConfig setting, with the paper's defaults and their ranges."""
+    config_flags.define_flags(TrainConfig, flag_values, checks=RANGES)
 
 
 def from_flags(flag_values: flags.FlagValues = flags.FLAGS) -> TrainConfig:
@@ -158,15 +183,53 @@ def from_flags(flag_values: flags.FlagValues = flags.FLAGS) -> TrainConfig:
 def read_run_config(run: RunDir) -> TrainConfig:
     """The settings a run was started with; settings added since take their defaults.
 
+    The manifests come back as paths that work from the current working directory: a stored
+    relative path is taken relative to the run folder (`write_run_config`). A flags.json written
+    before paths were stored that way holds them relative to the directory its run was started
+    in: such a path, found from the current directory but not from the run folder, is used as it
+    is, with a warning (`rmd-train --model_dir=...` rewrites it the new way when the run resumes).
+
     Raises:
         FormatError: naming the file when the folder holds no readable flags.json.
     """
-    return config_flags.from_flat_dict(TrainConfig, run.read_settings())
+    settings = run.read_settings()
+    if isinstance(settings.get("manifests"), list):
+        settings["manifests"] = [_from_run_folder(run, str(path)) for path in settings["manifests"]]
+    return config_flags.from_flat_dict(TrainConfig, settings)
 
 
 def write_run_config(run: RunDir, config: TrainConfig) -> None:
-    """Writes the run's flags.json: the flat flag names and values `read_run_config` reads."""
-    run.write_settings(config_flags.to_flat_dict(config))
+    """Writes the run's flags.json: the flat flag names and values `read_run_config` reads.
+
+    The manifests are stored relative to the run folder (WORKSPACE.md: a stored path is relative
+    to its file's folder), so the run reads back from any working directory and moves with its
+    workspace; absolute paths would break when the workspace moves.
+    """
+    settings = config_flags.to_flat_dict(config)
+    settings["manifests"] = [_to_run_folder(run, path) for path in settings["manifests"]]
+    run.write_settings(settings)
+
+
+def _to_run_folder(run: RunDir, path: str) -> str:
+    return Path(os.path.relpath(os.path.abspath(path), os.path.abspath(run.path))).as_posix()
+
+
+def _from_run_folder(run: RunDir, path: str) -> str:
+    if os.path.isabs(path):
+        return path
+    in_run = os.path.normpath(os.path.join(run.path, path))
+    if not os.path.exists(in_run) and os.path.exists(path):
+        logging.warning("%s: manifest %s is relative to the working directory (a flags.json written "
+                        "before paths were stored relative to the run folder)", run.flags_file, path)
+        return path
+    return in_run
+
+
+def resolved_settings(config: TrainConfig) -> dict[str, Any]:
+    """The flat settings with the manifests as absolute paths: one manifest, however spelt, compares equal."""
+    settings = config_flags.to_flat_dict(config)
+    settings["manifests"] = [os.path.abspath(path) for path in settings["manifests"]]
+    return settings
 
 
 def differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> dict:

@@ -5,10 +5,11 @@
 
 Every hyper-parameter of the paper is a flag with the paper's value as default
 (`rmd-train --helpfull`). Rerunning the same command resumes from the last
-checkpoint; SIGTERM saves a checkpoint before exiting.
+checkpoint; SIGTERM and SIGINT (Ctrl-C) save a checkpoint at the current step before exiting.
+Nothing is written before the flags, the manifests and the model have been checked.
 
-Exit status: 0 finished (max steps or --max_minutes), 1 stopped by SIGTERM (rerun to resume),
-2 bad input (flags, manifests), 3 training failed (repeated bad steps, unreadable data).
+Exit status: 0 finished (max steps or --max_minutes), 1 stopped by SIGTERM or SIGINT (rerun to
+resume), 2 bad input (flags, manifests), 3 training failed (repeated bad steps, unreadable data).
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from __future__ import annotations
 import json
 import sys
 
-from absl import flags, logging
+from absl import app, flags, logging
 
-from rmd_tf.cli import run_app
+from rmd_tf.cli import BAD_INPUT_EXIT, reports_errors
 from rmd_tf.train import config as train_config
 from rmd_tf.train.components import split_cpu
 
@@ -38,17 +39,31 @@ def main(argv) -> int:
     except TrainingError as error:
         print(f"error: {error}", file=sys.stderr)
         return TRAINING_FAILED_EXIT
+    except KeyboardInterrupt:  # Ctrl-C before the first step: the run folder is as it was
+        print("interrupted before training started; nothing was written", file=sys.stderr)
+        return 1
     logging.info("result: %s", json.dumps(result))
     print(json.dumps(result))
     if result["stopped"]:
-        print(f"stopped by SIGTERM at step {result['step']}; rerun the same command to resume", file=sys.stderr)
+        how = "interrupted" if result["stopped_by"] == "SIGINT" else f"stopped by {result['stopped_by']}"
+        print(f"{how} at step {result['step']}; rerun the same command to resume", file=sys.stderr)
         return 1
     return 0
 
 
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl's parsing, but a bad flag is one line and exit 2 (absl's own parser exits 1)."""
+    try:
+        return FLAGS(argv)
+    except flags.Error as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(BAD_INPUT_EXIT)
+
+
 def run() -> None:
     """Console entry point `rmd-train`."""
-    run_app(main, train_config.define_flags)
+    train_config.define_flags()
+    app.run(reports_errors(main), flags_parser=parse_flags)
 
 
 if __name__ == "__main__":

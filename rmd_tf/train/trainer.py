@@ -1,7 +1,9 @@
-"""The training loop: resumable checkpoints, summaries, progress, non-finite steps, SIGTERM.
+"""The training loop: resumable checkpoints, summaries, progress, non-finite steps, SIGTERM and SIGINT.
 
 State kept in the run folder (`rmd_tf.run_dir.RunDir`):
-    flags.json       the settings of the run (a changed setting on resume is reported)
+    flags.json       the settings of the run (a changed setting on resume is reported), written
+                     once everything that can refuse the run has been checked: a refused run
+                     leaves no folder behind and an existing run's settings untouched
     checkpoints/     tf.train.CheckpointManager: model, optimizer (step, Adam moments),
                      batches_seen (data position), nonfinite_steps
     train/           TensorBoard summaries
@@ -21,14 +23,17 @@ import numpy as np
 import tensorflow as tf
 from absl import logging
 
-from rmd_tf.config_flags import override, to_flat_dict
-from rmd_tf.errors import RmdError
+from rmd_tf.config_flags import override
+from rmd_tf.errors import InputError, RmdError
 from rmd_tf.losses import TERMS
 from rmd_tf.run_dir import RunDir
 from rmd_tf.train import components
 from rmd_tf.train.batch_norm import recalibrate_batch_norm
-from rmd_tf.train.config import TrainConfig, differences, read_run_config, write_run_config
+from rmd_tf.train.config import TrainConfig, differences, read_run_config, resolved_settings, write_run_config
 from rmd_tf.train.step import TrainStep, loss_from_outputs, network_input, split_views
+
+# Signals that stop a run with a checkpoint at the current step (preemption, Ctrl-C).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 class TrainingError(RmdError):
@@ -57,20 +62,23 @@ class Trainer:
         self.config = config
         self.run_dir = RunDir(config.run.model_dir)
         self.stop_requested = False
+        self.stop_signal: str | None = None  # "SIGTERM" or "SIGINT" once one asked the run to stop
         self.time_limit_reached = False
 
     # ---------------------------------------------------------------- setup
-    def _check_flags(self) -> None:
-        current = to_flat_dict(self.config)
+    def _report_changed_settings(self) -> None:
+        """Warns about each setting that differs from the run's flags.json (manifests compared resolved)."""
         if self.run_dir.is_run():
-            saved = to_flat_dict(read_run_config(self.run_dir))
-            for key, (was, now) in differences(saved, current).items():
+            saved = resolved_settings(read_run_config(self.run_dir))
+            for key, (was, now) in differences(saved, resolved_settings(self.config)).items():
                 logging.warning("setting %s changed since this run started: was %r, now %r", key, was, now)
-        write_run_config(self.run_dir, self.config)
 
     def _build(self) -> None:
+        """Everything the run needs, checked before anything is written: manifests, model, strategy,
+        the checkpoint to resume from and the data pipeline (a project error refuses the run)."""
         config, runtime, run = self.config, self.config.runtime, self.config.run
         pipeline = config.data.pipeline
+        components.check_manifests_exist(config.data)
         self.precision = components.choose_precision(runtime.precision)
         keras.mixed_precision.set_global_policy(self.precision)
         keras.utils.set_random_seed(pipeline.seed)
@@ -101,12 +109,10 @@ class Trainer:
         )
         self.resumed_from = self.manager.latest_checkpoint
         if self.resumed_from:
-            checkpoint.restore(self.resumed_from).assert_existing_objects_matched()
-            logging.info("resumed from %s at step %d", self.resumed_from, self.step)
+            self._restore(checkpoint)
         self.start_step = self.step
         dataset = components.build_dataset(config.data, int(self.batches_seen.numpy()) * pipeline.batch_size)
         self.dataset = self.strategy.experimental_distribute_dataset(dataset)
-        self.writer = tf.summary.create_file_writer(str(self.run_dir.summaries))
         logging.info(
             "precision %s, strategy %s (%d replica(s)), %d steps of %d pairs at %dx%d",
             self.precision,
@@ -117,6 +123,17 @@ class Trainer:
             pipeline.height,
             pipeline.width,
         )
+
+    def _restore(self, checkpoint: tf.train.Checkpoint) -> None:
+        try:
+            checkpoint.restore(self.resumed_from).assert_existing_objects_matched()
+        except (AssertionError, ValueError, tf.errors.OpError) as error:
+            reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            raise InputError(
+                f"{self.resumed_from}: the run's checkpoint does not fit the network of these settings "
+                f"({reason}); give the run's own settings (its flags.json) or another --model_dir"
+            ) from error
+        logging.info("resumed from %s at step %d", self.resumed_from, self.step)
 
     @property
     def step(self) -> int:
@@ -130,9 +147,15 @@ class Trainer:
             return None
         return self.manager.save(checkpoint_number=self.step)
 
-    def _on_sigterm(self, signum, frame) -> None:
-        del signum, frame
-        logging.warning("SIGTERM: saving a checkpoint after this step, then stopping")
+    def _on_stop_signal(self, signum, frame) -> None:
+        """SIGTERM or SIGINT: stop after this step with a checkpoint. A second Ctrl-C ends the process
+        at once (the previous checkpoint stays whole); a repeated SIGTERM (a preemption that
+        signals twice) is ignored, so the save it asked for completes."""
+        del frame
+        if signum == signal.SIGINT:
+            signal.signal(signum, signal.SIG_DFL)
+        self.stop_signal = signal.Signals(signum).name
+        logging.warning("%s: saving a checkpoint after this step, then stopping", self.stop_signal)
         self.stop_requested = True
 
     # -------------------------------------------------------------- summaries
@@ -161,15 +184,23 @@ class Trainer:
 
     # ------------------------------------------------------------------- loop
     def run(self) -> dict:
-        """Trains to max_steps (or until SIGTERM); returns the final step and last losses."""
-        self._check_flags()
+        """Trains to max_steps (or until SIGTERM or SIGINT); returns the final step and last losses.
+
+        Nothing is written before `_build` has checked everything that can refuse the run.
+        """
         self._build()
-        previous = signal.signal(signal.SIGTERM, self._on_sigterm)
+        self._report_changed_settings()
+        previous = {number: signal.signal(number, self._on_stop_signal) for number in STOP_SIGNALS}
         try:
-            return self._loop()
+            write_run_config(self.run_dir, self.config)
+            self.writer = tf.summary.create_file_writer(str(self.run_dir.summaries))
+            try:
+                return self._loop()
+            finally:
+                self.writer.flush()
         finally:
-            signal.signal(signal.SIGTERM, previous)
-            self.writer.flush()
+            for number, handler in previous.items():
+                signal.signal(number, handler)
 
     def _recalibrate_batch_norm(self) -> None:
         """Batch-norm statistics for the final weights (`rmd_tf.train.batch_norm`), on un-augmented data."""
@@ -262,6 +293,7 @@ class Trainer:
         return {
             "step": self.step,
             "stopped": self.stop_requested,
+            "stopped_by": self.stop_signal,
             "time_limit_reached": self.time_limit_reached,
             "checkpoint": saved,
             "nonfinite_steps": int(self.nonfinite_steps.numpy()),

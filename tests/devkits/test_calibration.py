@@ -276,3 +276,15 @@ def test_an_ideal_rig_written_by_the_demo_reads_back(tmp_path):
     assert stereo.baseline == pytest.approx(0.54, rel=1e-8)
     np.testing.assert_allclose(stereo.T_right_from_left[:3, 3], [-0.54, 0.0, 0.0], atol=1e-9)
     assert stereo.image_size == (256, 192)
+
+
+def test_a_rotation_with_overflowing_entries_is_refused_without_a_warning():
+    import warnings
+
+    from rmd_tf.devkits.parsing import rotation_problem
+
+    huge = np.array([[1e200, -1e200, 0.0], [1e200, 1e200, 0.0], [0.0, 0.0, 1.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert "not orthonormal" in rotation_problem(huge)
+    assert rotation_problem(np.eye(3)) is None

@@ -8,6 +8,7 @@ import keras
 import numpy as np
 import pytest
 import tensorflow as tf
+from predict_helpers import cli, png_header_only
 
 from rmd_tf.export.saved_model import export_saved_model
 from rmd_tf.model import build_relative_depthnet
@@ -36,10 +37,6 @@ def exported(run_dir, tmp_path_factory):
     path = tmp_path_factory.mktemp("exports") / "model"
     export_saved_model(model, path, HEIGHT, WIDTH)
     return path, model, tf.saved_model.load(str(path))
-
-
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=600)
 
 
 def test_saved_model_matches_the_keras_model(exported, rng):
@@ -107,20 +104,31 @@ def test_export_cli_and_its_errors(run_dir, tmp_path):
 
 
 def test_predict_on_a_folder_with_a_corrupt_file(exported, tmp_path, rng):
+    """Same-stem inputs get their own outputs; a corrupt and an over-large file are reported, exit 1."""
     images = tmp_path / "images"
     images.mkdir()
-    for name in ("a.png", "b.jpg"):
+    for name in ("a.png", "a.jpg", "b.jpg"):
         cv2.imwrite(str(images / name), (rng.random((48, 80, 3)) * 255).astype(np.uint8))
     (images / "c.png").write_bytes(b"\x89PNG broken")
+    (images / "huge.png").write_bytes(png_header_only(20000, 20000))
+    before = {path.name: path.read_bytes() for path in images.iterdir()}
     out = tmp_path / "out"
     result = cli("rmd_tf.predict", f"--model={exported[0]}", f"--input={images}", f"--output_dir={out}",
-                 "--median_depth=3.0")
-    assert result.returncode == 1
-    assert "c.png" in result.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["a.npy", "a.png", "b.npy", "b.png"]
-    depth = np.load(out / "a.npy")
+                 "--median_depth=3.0", "--batch_size=2")
+    assert result.returncode == 1, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    failed = [line for line in result.stderr.splitlines() if line.startswith("failed: ")]
+    assert len(failed) == 2 and "c.png: not a readable image" in failed[0]
+    assert "huge.png: 20000x20000 pixels (400 MP) is over --max_image_pixels=100000000" in failed[1]
+    assert sorted(p.name for p in out.iterdir()) == ["a.jpg.npy", "a.jpg.png", "a.png.npy", "a.png.png",
+                                                     "b.jpg.npy", "b.jpg.png"]
+    assert {path.name: path.read_bytes() for path in images.iterdir()} == before
+    assert "/5 images (" in result.stdout and "left" in result.stdout  # progress: total and time left
+    assert "3 image(s) written" in result.stdout and "2 failed" in result.stdout
+    depth = np.load(out / "a.png.npy")
     assert depth.shape == (48, 80) and depth.dtype == np.float32 and np.all(depth > 0)
-    assert cv2.imread(str(out / "a.png")).shape == (48, 160, 3)  # input | depth
+    assert not np.array_equal(depth, np.load(out / "a.jpg.npy"))  # two images, two outputs
+    assert cv2.imread(str(out / "a.png.png")).shape == (48, 160, 3)  # input | depth
 
 
 @pytest.mark.slow  # the README's Tests section lists the slow tests
@@ -133,7 +141,7 @@ def test_predict_on_a_video_writes_one_output_per_frame(run_dir, tmp_path, rng):
     out = tmp_path / "out"
     result = cli("rmd_tf.predict", f"--model={run_dir[0]}", f"--input={video}", f"--output_dir={out}")
     assert result.returncode == 0, result.stderr[-2000:]
-    assert sorted(p.name for p in out.glob("*.npy")) == [f"frame_{i:06d}.npy" for i in range(5)]
+    assert sorted(p.name for p in out.glob("*.npy")) == [f"clip.avi.{i:06d}.npy" for i in range(5)]
 
 
 def test_predict_errors_are_clear(tmp_path, exported):

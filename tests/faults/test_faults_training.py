@@ -1,4 +1,4 @@
-"""Fault injection on training: SIGKILL, a kill during a checkpoint save, SIGTERM, bad batches.
+"""Fault injection on training: SIGKILL, a kill during a checkpoint save, SIGTERM, SIGINT, bad batches.
 
 The kill tests run `rmd-train` (`python -m rmd_tf.train.main`) as a real child process on a tiny
 synthetic stereo manifest and kill it with real signals at a step drawn at random (the draw is
@@ -76,8 +76,9 @@ class Child:
         raise AssertionError(f"no step {step} in the child's log:\n{''.join(self.lines)[-3000:]}")
 
     def finish(self, timeout: float = 900.0) -> int:
-        self.stdout = self.process.communicate(timeout=timeout)[0]
+        self.stdout, rest = self.process.communicate(timeout=timeout)
         self._reader.join(timeout=10)
+        self.lines.append(rest or "")  # the end of stderr, when communicate read it before the reader did
         return self.process.returncode
 
     @property
@@ -148,6 +149,27 @@ def test_sigterm_saves_a_checkpoint_at_the_current_step_and_exits_1(manifest, tm
     assert result["stopped"] and 3 <= result["step"] < MAX_STEPS
     assert checkpoint_step(tmp_path / "run") == result["step"]  # the only checkpoint: the one SIGTERM wrote
     assert "SIGTERM" in child.log and "rerun the same command to resume" in child.log
+
+
+@pytest.mark.slow
+def test_sigint_saves_a_checkpoint_at_the_current_step_exits_1_and_a_rerun_resumes(manifest, tmp_path):
+    """Ctrl-C: no KeyboardInterrupt traceback, one line, the steps since the last checkpoint kept."""
+    command = train_command(manifest, tmp_path / "run", checkpoint_every_steps=1000)
+    child = Child(command)
+    child.wait_for_step(3)
+    child.process.send_signal(signal.SIGINT)
+    assert child.finish() == 1, child.log[-3000:]
+    result = json.loads(child.stdout.strip().splitlines()[-1])
+    assert result["stopped"] and result["stopped_by"] == "SIGINT" and 3 <= result["step"] < MAX_STEPS
+    assert checkpoint_step(tmp_path / "run") == result["step"]  # the only checkpoint: the one SIGINT wrote
+    assert f"interrupted at step {result['step']}; rerun the same command to resume\n" in child.log
+    assert "Traceback" not in child.log and "KeyboardInterrupt" not in child.log
+
+    rerun = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert f"at step {result['step']}" in rerun.stderr and "resumed from" in rerun.stderr
+    assert "changed since this run started" not in rerun.stderr
+    assert json.loads(rerun.stdout.strip().splitlines()[-1])["step"] == MAX_STEPS
 
 
 # A child that saves a checkpoint again and again, each time with every value set to the save's number;

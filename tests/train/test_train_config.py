@@ -2,6 +2,10 @@
 every experiment flag file parses, and the demo's and the preprocessing apps' flags come from
 the same fields."""
 
+import json
+import logging
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,7 +16,9 @@ from rmd_tf import config_flags
 from rmd_tf.config_flags import override, to_flat_dict
 from rmd_tf.errors import InputError
 from rmd_tf.run_dir import RunDir
-from rmd_tf.train.config import TrainConfig, define_flags, differences, from_flags, read_run_config
+from rmd_tf.train.config import (
+    TrainConfig, define_flags, differences, from_flags, read_run_config, resolved_settings, write_run_config,
+)
 
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 
@@ -99,9 +105,41 @@ def test_flags_reach_their_nested_settings():
 
 def test_bad_values_fail_when_the_config_is_built():
     with pytest.raises(InputError, match="height must be a positive multiple of 32"):
-        from_flags(train_flags("--height=100"))
+        override(TrainConfig(), height=100)
     with pytest.raises(flags.IllegalFlagValueError):
         train_flags("--precision=float8")
+
+
+@pytest.mark.parametrize("flag", [
+    "--learning_rate=0", "--learning_rate=-1e-4", "--num_scales=0", "--num_scales=5", "--batch_size=0",
+    "--height=100", "--width=0", "--height=-32", "--epochs=0", "--max_steps=-1", "--max_minutes=-1",
+    "--keep_checkpoints=0", "--checkpoint_every_steps=0", "--summary_every_steps=0",
+    "--image_summary_every_steps=0", "--photometric_weight=-0.1", "--ssim_weight=-1",
+    "--geometric_weight=-0.1", "--smoothness_weight=-0.01", "--views_per_scene=0", "--lr_power=-0.9",
+    "--adam_beta1=1", "--adam_beta2=-0.1", "--adam_epsilon=0", "--max_consecutive_nonfinite=0",
+    "--bn_recalibration_batches=-1", "--log_every_seconds=-1",
+])
+def test_nonsense_is_refused_when_the_flags_are_parsed(flag):
+    name = flag.split("=")[0]
+    with pytest.raises(flags.IllegalFlagValueError, match=f"flag {name}="):
+        train_flags(flag)
+
+
+def test_the_edges_of_the_ranges_are_accepted():
+    config = from_flags(train_flags("--learning_rate=1e-9", "--num_scales=1", "--batch_size=1", "--height=32",
+                                    "--width=32", "--epochs=1", "--max_steps=0", "--keep_checkpoints=1",
+                                    "--ssim_weight=0", "--adam_beta1=0", "--lr_power=0", "--views_per_scene=1"))
+    assert config.loss.num_scales == 1 and config.data.pipeline.height == 32
+    assert from_flags(train_flags("--num_scales=4")).loss.num_scales == 4
+
+
+def test_the_cli_refuses_a_bad_flag_with_one_line_exit_2_and_writes_nothing(tmp_path):
+    run = tmp_path / "run"
+    result = subprocess.run([sys.executable, "-m", "rmd_tf.train.main", "--manifests=m.json", f"--model_dir={run}",
+                             "--learning_rate=-1"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr[-3000:]
+    assert "error: flag --learning_rate=-1.0: must be > 0\n" in result.stderr
+    assert "Traceback" not in result.stderr and not run.exists()
 
 
 def test_flags_json_keeps_its_flat_format_and_old_runs_load(tmp_path):
@@ -113,7 +151,46 @@ def test_flags_json_keeps_its_flat_format_and_old_runs_load(tmp_path):
     saved = {**flat, "retired_setting": 1}
     del saved["keep_checkpoints"]
     RunDir(tmp_path).write_settings(saved)
-    assert read_run_config(RunDir(tmp_path)) == config
+    assert read_run_config(RunDir(tmp_path)) == override(config, manifests=[str(tmp_path / "a.json")])
+
+
+def manifest_file(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("{}", encoding="utf-8")
+    return path
+
+
+def test_manifests_are_stored_relative_to_the_run_and_read_from_any_directory(tmp_path, monkeypatch):
+    manifest_file(tmp_path / "ws" / "manifests" / "kitti" / "manifest.json")
+    monkeypatch.chdir(tmp_path / "ws")
+    run = RunDir("runs/kitti")
+    config = override(TrainConfig(), manifests=["manifests/kitti/manifest.json"], model_dir="runs/kitti")
+    write_run_config(run, config)
+    stored = json.loads(run.flags_file.read_text(encoding="utf-8"))["manifests"]
+    assert stored == ["../../manifests/kitti/manifest.json"]
+
+    monkeypatch.chdir(tmp_path)  # another working directory, the run named from there
+    elsewhere = read_run_config(RunDir("ws/runs/kitti"))
+    assert [Path(m).resolve() for m in elsewhere.data.manifests] == [
+        (tmp_path / "ws" / "manifests" / "kitti" / "manifest.json").resolve()]
+    # The same manifest spelt another way is no changed setting; another manifest is.
+    spelt_otherwise = override(config, manifests=[str(tmp_path / "ws" / "manifests" / "kitti" / "manifest.json")])
+    assert differences(resolved_settings(elsewhere), resolved_settings(spelt_otherwise)) == {}
+    other = override(config, manifests=["ws/manifests/mc/manifest.json"])
+    assert set(differences(resolved_settings(elsewhere), resolved_settings(other))) == {"manifests"}
+
+
+def test_an_old_flags_json_with_paths_relative_to_its_working_directory_still_reads(tmp_path, monkeypatch, caplog):
+    manifest_file(tmp_path / "manifests" / "kitti" / "manifest.json")
+    monkeypatch.chdir(tmp_path)
+    run = RunDir("runs/kitti")
+    run.write_settings({**to_flat_dict(TrainConfig()), "manifests": ["manifests/kitti/manifest.json"]})
+    with caplog.at_level(logging.WARNING):
+        assert read_run_config(run).data.manifests == ["manifests/kitti/manifest.json"]
+    assert "relative to the working directory" in caplog.text
+    write_run_config(run, read_run_config(run))  # a resumed run rewrites it the new way
+    assert json.loads(run.flags_file.read_text(encoding="utf-8"))["manifests"] == [
+        "../../manifests/kitti/manifest.json"]
 
 
 def test_differences_name_each_changed_setting():

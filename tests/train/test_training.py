@@ -2,6 +2,7 @@
 
 import json
 import logging
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,9 +13,12 @@ import pytest
 import tensorflow as tf
 from training_helpers import HEIGHT, WIDTH, evaluate, tiny_config
 
+from rmd_tf.errors import InputError, RmdError
 from rmd_tf.model import build_relative_depthnet
+from rmd_tf.run_dir import RunDir
 from rmd_tf.synthetic import write_stereo_dataset
 from rmd_tf.train.restore import load_trained_model
+from rmd_tf.train.config import write_run_config
 from rmd_tf.train.schedule import paper_learning_rate
 from rmd_tf.train.trainer import Trainer, TrainingError
 
@@ -101,11 +105,33 @@ def test_a_resumed_run_equals_an_uninterrupted_one(manifest, tmp_path):
         np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-6)
 
 
-def test_a_changed_setting_is_reported_on_resume(manifest, tmp_path, caplog):
-    Trainer(tiny_config(manifest, tmp_path / "run"))._check_flags()
+def test_a_changed_setting_is_reported_on_resume(manifest, tmp_path, caplog, monkeypatch):
+    write_run_config(RunDir(tmp_path / "run"), tiny_config(manifest, tmp_path / "run"))
+    monkeypatch.chdir(Path(manifest).parent)  # the same manifest, named from elsewhere: no change
     with caplog.at_level(logging.WARNING):
-        Trainer(tiny_config(manifest, tmp_path / "run", learning_rate=5e-4))._check_flags()
+        Trainer(tiny_config(Path(manifest).name, tmp_path / "run", learning_rate=5e-4))._report_changed_settings()
     assert "setting learning_rate changed since this run started: was 0.001, now 0.0005" in caplog.text
+    assert "setting manifests changed" not in caplog.text
+
+
+def test_a_refused_run_leaves_no_run_folder(manifest, tmp_path):
+    with pytest.raises(InputError, match="manifest .*missing.json does not exist"):
+        Trainer(tiny_config(tmp_path / "missing.json", tmp_path / "run")).run()
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_refused_rerun_leaves_the_runs_settings_as_they_were(manifest, tmp_path):
+    """A bad record is found after the model is built; the existing run's flags.json is untouched."""
+    data = tmp_path / "data"
+    shutil.copytree(Path(manifest).parent, data)
+    next(data.glob("*/images/*.png")).unlink()
+    run = RunDir(tmp_path / "run")
+    write_run_config(run, tiny_config(manifest, run.path))
+    before = run.flags_file.read_bytes()
+    with pytest.raises(RmdError, match="missing|does not exist|not found"):
+        Trainer(tiny_config(data / Path(manifest).name, run.path, learning_rate=5e-4)).run()
+    assert run.flags_file.read_bytes() == before
+    assert sorted(p.name for p in run.path.iterdir()) == ["flags.json"]
 
 
 def assert_summaries_written(run_dir):
