@@ -16,7 +16,7 @@ import numpy as np
 
 from rmd_tf.errors import InputError
 
-# Lowe's ratio test threshold, as measured on the Middlebury pair (DESIGN.md).
+# Lowe's ratio test threshold, chosen on the Middlebury pair.
 RATIO = 0.8
 
 

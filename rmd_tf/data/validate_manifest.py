@@ -9,10 +9,12 @@
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Sequence
 
 from absl import app, flags
 
+from rmd_tf.cli import BAD_INPUT_EXIT, run_app
 from rmd_tf.data.manifest import read_manifest
 from rmd_tf.data.manifest_validation import validate_manifest
 from rmd_tf.errors import FormatError
@@ -27,13 +29,14 @@ def check_file(path: str | os.PathLike, check_images: bool = True, decode: bool 
         decode: decode every image fully (finds truncated files; slow).
 
     Returns:
-        The exit status: 0 when the manifest is valid, 1 otherwise.
+        The exit status: 0 when the manifest is valid, 1 when it has problems, 2 when it
+        cannot be read at all (missing, not JSON, not a manifest): the README's "bad input".
     """
     try:
         manifest = read_manifest(path)
     except (FormatError, OSError) as error:
-        print(f"error: {error}")
-        return 1
+        print(f"error: {error}", file=sys.stderr)
+        return BAD_INPUT_EXIT
     problems = validate_manifest(manifest, check_images=check_images, decode=decode)
     for problem in problems:
         print(problem)
@@ -67,8 +70,7 @@ def main(argv: Sequence[str], flag_values: flags.FlagValues = flags.FLAGS) -> in
 def run() -> None:
     """Console entry point `rmd-validate-manifest`."""
     # Flags are defined only here, so an app importing this module keeps its own --manifest.
-    define_flags()
-    app.run(main)
+    run_app(main, define_flags)
 
 
 if __name__ == "__main__":

@@ -17,9 +17,9 @@ from __future__ import annotations
 import json
 import sys
 
-from absl import app, flags, logging
+from absl import flags, logging
 
-from rmd_tf.cli import BAD_INPUT_EXIT, reports_errors
+from rmd_tf.cli import run_app
 from rmd_tf.train import config as train_config
 from rmd_tf.train.components import split_cpu
 
@@ -51,19 +51,9 @@ def main(argv) -> int:
     return 0
 
 
-def parse_flags(argv: list[str]) -> list[str]:
-    """absl's parsing, but a bad flag is one line and exit 2 (absl's own parser exits 1)."""
-    try:
-        return FLAGS(argv)
-    except flags.Error as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(BAD_INPUT_EXIT)
-
-
 def run() -> None:
     """Console entry point `rmd-train`."""
-    train_config.define_flags()
-    app.run(reports_errors(main), flags_parser=parse_flags)
+    run_app(main, train_config.define_flags)
 
 
 if __name__ == "__main__":

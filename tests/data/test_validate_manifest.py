@@ -27,8 +27,10 @@ def test_check_file(tmp_path, capsys):
     assert "pairs[1] (scene 'scene1') image2: file does not exist" in out and "1 problem(s)" in out
     broken = tmp_path / "broken.json"
     broken.write_text("{")
-    assert cli.check_file(broken) == 1
-    assert "invalid JSON" in capsys.readouterr().out
+    assert cli.check_file(broken) == 2  # unreadable: bad input, as a missing file
+    assert "invalid JSON" in capsys.readouterr().err
+    assert cli.check_file(tmp_path / "missing.json") == 2
+    assert "missing.json" in capsys.readouterr().err
 
 
 def test_main_in_process(tmp_path, capsys):
