@@ -271,11 +271,11 @@ def report(root: Path, timings: dict, data: dict, preprocessing: dict, training:
 def main(argv) -> int:
     if len(argv) > 1:
         raise InputError(f"unexpected arguments: {argv[1:]}")
-    root = Path(FLAGS.workspace)
-    root.mkdir(parents=True, exist_ok=True)
+    config = training_config()  # checked before anything is rendered or written
     size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
                     FLAGS.render_height, FLAGS.render_width)
-    config = training_config()
+    root = Path(FLAGS.workspace)
+    root.mkdir(parents=True, exist_ok=True)
     timings, clock = {}, time.monotonic()
 
     def lap(stage: str):

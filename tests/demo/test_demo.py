@@ -19,6 +19,14 @@ def demo(workspace, *args):
                           check=False, capture_output=True, text=True, timeout=1800)
 
 
+def test_a_bad_training_size_is_refused_before_anything_is_rendered(tmp_path):
+    workspace = tmp_path / "demo"
+    done = demo(workspace, "--height=70")
+    assert done.returncode == 2, done.stderr[-3000:]
+    assert "error: height must be a positive multiple of 32: 70" in done.stderr
+    assert "Traceback" not in done.stderr and not workspace.exists()
+
+
 def test_tiny_demo_writes_every_artefact(tmp_path):
     done = demo(tmp_path, *TINY)
     assert done.returncode == 0, done.stderr[-3000:]
