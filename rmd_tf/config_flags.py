@@ -62,10 +62,13 @@ def setting(
     return dataclasses.field(default=default, metadata=metadata)
 
 
-def keyed_setting(default_factory: Callable[[], dict], pattern: str, key_help: Mapping[str, str]) -> Any:
-    """A dict-of-floats field with one flag per key, named `pattern.format(key)`."""
+def keyed_setting(
+    default_factory: Callable[[], dict], pattern: str, key_help: Mapping[str, str],
+    lower_bound: float | None = None,
+) -> Any:
+    """A dict-of-floats field with one flag per key, named `pattern.format(key)`, each >= `lower_bound`."""
     return dataclasses.field(default_factory=default_factory,
-                             metadata={"keyed": pattern, "key_help": dict(key_help)})
+                             metadata={"keyed": pattern, "key_help": dict(key_help), "lower_bound": lower_bound})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,7 +134,6 @@ def define_flags(
     only: typing.Iterable[str] | None = None,
     skip_defined: bool = False,
     notes: Mapping[str, str] | None = None,
-    checks: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> None:
     """Defines one absl flag per leaf of `config` (a class: its defaults; an instance: its values).
 
@@ -142,17 +144,14 @@ def define_flags(
         skip_defined: leave flags that already exist alone (several apps sharing one group).
         notes: flat name -> a sentence appended to that flag's help (why a tool's default
             differs from the field's, say).
-        checks: flat name -> range metadata (`lower_bound`, `upper_bound`, `above`, `below`,
-            `validator`) added to that field's, for fields whose own module states no range.
     """
     by_name = _leaves_by_name(config)
     names = list(by_name) if only is None else _known(config, only)
-    notes, checks = dict(notes or {}), dict(checks or {})
+    notes = dict(notes or {})
     _known(config, notes)
-    _known(config, checks)
     for name in names:
         if not (skip_defined and name in flag_values):
-            _define(by_name[name], flag_values, notes.get(name), checks.get(name, {}))
+            _define(by_name[name], flag_values, notes.get(name))
 
 
 def _known(config: Any, names: typing.Iterable[str]) -> list[str]:
@@ -165,9 +164,9 @@ def _known(config: Any, names: typing.Iterable[str]) -> list[str]:
 
 
 def _define(
-    leaf: Leaf, flag_values: flags.FlagValues, note: str | None = None, checks: Mapping[str, Any] | None = None
+    leaf: Leaf, flag_values: flags.FlagValues, note: str | None = None
 ) -> None:
-    metadata, default, text = {**leaf.field.metadata, **(checks or {})}, leaf.default, _help(leaf)
+    metadata, default, text = leaf.field.metadata, leaf.default, _help(leaf)
     if note:
         text = f"{text} {note}"
     bounds = {key: metadata.get(key) for key in ("lower_bound", "upper_bound") if metadata.get(key) is not None}

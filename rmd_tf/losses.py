@@ -38,6 +38,8 @@ from rmd_tf.errors import InputError
 from rmd_tf.geometry import WarpResult, check_image, check_pose, inverse_pose, warp
 from rmd_tf.model.scale import scale_transform
 
+# Relative DepthNet's outputs: scales 1, 1/2, 1/4, 1/8.
+MAX_SCALES = 4
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
@@ -272,9 +274,12 @@ class LossConfig:
         lambda: {name: term.default_weight for name, term in TERMS.items()},
         "{}_weight",
         {name: term.help for name, term in TERMS.items()},
+        lower_bound=0.0,
     )
-    smoothness_c: float = setting(5.0, "c of the adaptive smoothness weight exp(-c L_ph / σ) (paper: 5).")
-    num_scales: int = setting(4, "Output scales supervised (1, 1/2, 1/4, 1/8).")
+    smoothness_c: float = setting(5.0, "c of the adaptive smoothness weight exp(-c L_ph / σ) (paper: 5).",
+                                  lower_bound=0.0)
+    num_scales: int = setting(4, "Output scales supervised (1, 1/2, 1/4, 1/8).", lower_bound=1,
+                              upper_bound=MAX_SCALES)
     scale_transform: bool = setting(
         True, "Real depth D = μ exp(D_rel); --noscale_transform is the paper's 'w/o ST' ablation."
     )

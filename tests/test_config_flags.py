@@ -137,7 +137,7 @@ class Ranged:
     rate: float = setting(1e-3, "Rate.", above=0.0)
     beta: float = setting(0.9, "Beta.", lower_bound=0.0, below=1.0)
     size: int = setting(64, "Size.", validator=(lambda value: value % 32 == 0, "a multiple of 32"))
-    count: int = setting(3, "Count.")
+    count: int = setting(3, "Count.", lower_bound=1)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -148,14 +148,12 @@ class Ranged:
     ("--size=48", "flag --size=48: must be a multiple of 32"),
     ("--count=0", "flag --count=0: 0 is not a positive integer"),
 ])
-def test_strict_bounds_validators_and_extra_checks_refuse_nonsense_when_parsed(argv, message):
+def test_strict_bounds_and_validators_refuse_nonsense_when_parsed(argv, message):
     values = flags.FlagValues()
-    define_flags(Ranged, values, checks={"count": {"lower_bound": 1}})
+    define_flags(Ranged, values)
     with pytest.raises(flags.IllegalFlagValueError, match=message):
         values(["prog", argv])
     fine = flags.FlagValues()
-    define_flags(Ranged, fine, checks={"count": {"lower_bound": 1}})
+    define_flags(Ranged, fine)
     fine(["prog", "--rate=1e-9", "--beta=0", "--size=96", "--count=1"])
     assert from_flags(Ranged, fine) == Ranged(rate=1e-9, beta=0.0, size=96, count=1)
-    with pytest.raises(KeyError, match="nonsense"):
-        define_flags(Ranged, flags.FlagValues(), checks={"nonsense": {"lower_bound": 1}})

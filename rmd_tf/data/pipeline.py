@@ -50,6 +50,8 @@ from rmd_tf.errors import InputError
 SIZE_MULTIPLE = 32
 # Salts that give the index streams and the augmentation their own random streams.
 _INDEX_STREAM, _AUGMENTATION_STREAM = 1, 2
+# Checked when a size flag is parsed (`rmd_tf.config_flags`), and again in `__post_init__`.
+_MULTIPLE_OF_SIZE = (lambda value: value % SIZE_MULTIPLE == 0, f"a multiple of {SIZE_MULTIPLE}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,9 +76,12 @@ class PipelineConfig:
         deterministic: keep the element order under parallelism (content is seeded either way).
     """
 
-    height: int = setting(256, "Training image height (multiple of 32).")
-    width: int = setting(512, "Training image width (multiple of 32).")
-    batch_size: int = setting(12, "View pairs per step over all replicas (paper: 12 pairs = 24 images).")
+    height: int = setting(256, "Training image height (multiple of 32).", lower_bound=SIZE_MULTIPLE,
+                          validator=_MULTIPLE_OF_SIZE)
+    width: int = setting(512, "Training image width (multiple of 32).", lower_bound=SIZE_MULTIPLE,
+                         validator=_MULTIPLE_OF_SIZE)
+    batch_size: int = setting(12, "View pairs per step over all replicas (paper: 12 pairs = 24 images).",
+                              lower_bound=1)
     augment: bool = setting(True, "Flip, scale+crop and colour augmentation (paper's recipe).")
     augmentation: AugmentationConfig = AugmentationConfig()
     views_per_scene: int | None = None

@@ -28,20 +28,12 @@ from absl import flags, logging
 
 from rmd_tf import config_flags
 from rmd_tf.config_flags import setting
-from rmd_tf.data.pipeline import SIZE_MULTIPLE, PipelineConfig
-from rmd_tf.losses import TERMS, LossConfig
+from rmd_tf.data.pipeline import PipelineConfig
+from rmd_tf.losses import LossConfig
 from rmd_tf.run_dir import RunDir
 
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 STRATEGIES = ("default", "mirrored", "multi_worker", "tpu")
-# Relative DepthNet's outputs: scales 1, 1/2, 1/4, 1/8.
-MAX_SCALES = 4
-
-
-def _multiple_of_size(value: int) -> bool:
-    return value % SIZE_MULTIPLE == 0
-
-
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """What is trained on, and how pairs are prepared."""
@@ -158,21 +150,9 @@ class TrainConfig:
     run: RunConfig = dataclasses.field(default_factory=RunConfig)
 
 
-# The ranges of the settings whose fields (PipelineConfig, LossConfig) state none; checked when
-# the flags are parsed, so nonsense is refused with one line before anything is built.
-RANGES = {
-    "height": {"lower_bound": SIZE_MULTIPLE, "validator": (_multiple_of_size, f"a multiple of {SIZE_MULTIPLE}")},
-    "width": {"lower_bound": SIZE_MULTIPLE, "validator": (_multiple_of_size, f"a multiple of {SIZE_MULTIPLE}")},
-    "batch_size": {"lower_bound": 1},
-    "num_scales": {"lower_bound": 1, "upper_bound": MAX_SCALES},
-    "smoothness_c": {"lower_bound": 0.0},
-    **{f"{name}_weight": {"lower_bound": 0.0} for name in TERMS},
-}
-
-
 def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     """Defines one flag per TrainConfig setting, with the paper's defaults and their ranges."""
-    config_flags.define_flags(TrainConfig, flag_values, checks=RANGES)
+    config_flags.define_flags(TrainConfig, flag_values)
 
 
 def from_flags(flag_values: flags.FlagValues = flags.FLAGS) -> TrainConfig:

@@ -23,7 +23,7 @@ def test_a_bad_training_size_is_refused_before_anything_is_rendered(tmp_path):
     workspace = tmp_path / "demo"
     done = demo(workspace, "--height=70")
     assert done.returncode == 2, done.stderr[-3000:]
-    assert "error: height must be a positive multiple of 32: 70" in done.stderr
+    assert "error: flag --height=70: must be a multiple of 32" in done.stderr  # refused when parsed
     assert "Traceback" not in done.stderr and not workspace.exists()
 
 
