@@ -31,7 +31,7 @@ from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import image_files, read_bgr
 from rmd_tf.devkits.mannequin import mannequin_pixel_intrinsics, read_mannequin_clip
 from rmd_tf.errors import FormatError
-from rmd_tf.geometry import relative_pose
+from rmd_tf.poses import relative_pose
 from rmd_tf.image_io import read_rgb
 
 FLAGS = flags.FLAGS

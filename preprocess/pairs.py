@@ -27,7 +27,7 @@ from preprocess.median_depth import median_depth
 from preprocess.runner import SceneResult
 from rmd_tf.config_flags import setting
 from rmd_tf.data.manifest import PairRecord
-from rmd_tf.geometry import relative_pose
+from rmd_tf.poses import relative_pose
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,7 +25,6 @@ from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import is_video
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_text_atomic
-from rmd_tf.geometry import scale_intrinsics
 
 FLAGS = flags.FLAGS
 IMAGES_DIR = "images"
@@ -109,6 +108,10 @@ def process_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
         reconstruction = colmap.read_model(source / FLAGS.import_model)
     else:
         K = parse_intrinsics(FLAGS.intrinsics)
+        if K is not None:
+            from rmd_tf.geometry import scale_intrinsics  # noqa: PLC0415  (TensorFlow: only with --intrinsics)
+
+            K = scale_intrinsics(K, scale, scale).numpy()
         sequential = FLAGS.matcher == "sequential" or (
             FLAGS.matcher == "auto" and (is_video(source) or len(names) > 50)
         )
@@ -116,7 +119,7 @@ def process_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
             images_dir,
             scene_dir / "colmap",
             image_names=names,
-            K=None if K is None else scale_intrinsics(K, scale, scale).numpy(),
+            K=K,
             sequential=sequential,
             seed=FLAGS.seed,
             mapper=FLAGS.mapper,

@@ -5,8 +5,8 @@ Data flows through the subpackages in this order (the layers: README "Structure"
 transform) -> `geometry` (warp) -> `losses` -> `train`.
 """
 
-from rmd_tf._tensorflow import import_tensorflow as _import_tensorflow
+from rmd_tf._tensorflow import check_tensorflow_installation as _check_tensorflow_installation
 
-_import_tensorflow()
+_check_tensorflow_installation()  # package metadata only: TensorFlow is imported where it is used
 
 __version__ = "0.1.0"

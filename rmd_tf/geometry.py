@@ -28,6 +28,7 @@ import numpy as np
 import tensorflow as tf
 
 from rmd_tf.errors import InputError
+from rmd_tf.poses import invert_pose, pose_matrix, relative_pose  # noqa: F401  (re-exported)
 
 # Points closer than this to the camera plane (in the scene's units) cannot be
 # projected; they are marked invalid instead of dividing by ~0.
@@ -153,32 +154,6 @@ def flip_pose(T: tf.Tensor) -> tf.Tensor:
     T = tf.convert_to_tensor(T)
     mirror = tf.constant([-1.0, 1.0, 1.0, 1.0], T.dtype)
     return T * mirror[:, None] * mirror[None, :]
-
-
-# ---------------------------------------------------------- poses (NumPy side)
-def invert_pose(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid poses [..., 4, 4] (NumPy, float64)."""
-    T = np.asarray(T, np.float64)
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def relative_pose(cam2_from_world: np.ndarray, cam1_from_world: np.ndarray) -> np.ndarray:
-    """T_2_from_1 [4, 4] from two world -> camera poses (COLMAP's cam_from_world)."""
-    return np.asarray(cam2_from_world, np.float64) @ invert_pose(cam1_from_world)
-
-
-def pose_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    """A [4, 4] pose from a [3, 3] rotation and a [3] translation."""
-    T = np.eye(4)
-    T[:3, :3] = rotation
-    T[:3, 3] = np.reshape(translation, 3)
-    return T
 
 
 # --------------------------------------------------------- projection in TF

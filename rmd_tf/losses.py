@@ -4,10 +4,12 @@ Per scale s and view k (target k, source the other view):
 
     L = Σ_s Σ_k λ_ph L_ph + λ_ssim L_ssim + λ_gc L_gc + (λ_s / s) L_smooth
 
-Each term is one entry of the registry `TERMS`: its name, its paper weight, the help of its
-`--<name>_weight` flag and the function that computes it from a `Reconstruction` (one view
-rebuilt from the other at one scale). `total_loss` loops over the registry, so a new term is
-one function and one entry here (the README's "Adding a loss term").
+Each term is declared once in the registry `TERMS` (`rmd_tf.loss_config`, free of TensorFlow so
+the flags can be defined without it): its name, its paper weight and the help of its
+`--<name>_weight` flag. Its function, from a `Reconstruction` (one view rebuilt from the other at
+one scale) to a per-sample value, is the entry of the same name in `TERM_FUNCTIONS` here.
+`total_loss` loops over the registry, so a new term is one function here and one entry in each
+of the two dicts (the README's "Adding a loss term").
 
 Choices the paper leaves open, decided here:
 
@@ -27,19 +29,15 @@ Choices the paper leaves open, decided here:
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
 import tensorflow as tf
 
-from rmd_tf.config_flags import keyed_setting, setting
-from rmd_tf.errors import InputError
+from rmd_tf.loss_config import MAX_SCALES, TERMS, LossConfig, LossTerm  # noqa: F401  (re-exported)
 from rmd_tf.geometry import WarpResult, check_image, check_pose, inverse_pose, warp
 from rmd_tf.model.scale import scale_transform
 
-# Relative DepthNet's outputs: scales 1, 1/2, 1/4, 1/8.
-MAX_SCALES = 4
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
@@ -231,65 +229,16 @@ def smoothness_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Te
 
 
 # ----------------------------------------------------------------- registry
-@dataclasses.dataclass(frozen=True)
-class LossTerm:
-    """One term of the loss.
-
-    Attributes:
-        name: the key of its value in `LossOutput.terms`, of its weight in `LossConfig.weights`
-            and of its flag `--<name>_weight`.
-        default_weight: the paper's λ.
-        help: the flag's help.
-        compute: per-sample value [B] of one direction at one scale.
-        divided_by_scale: the weight at scale s is λ / s (the paper's smoothness weight).
-    """
-
-    name: str
-    default_weight: float
-    help: str
-    compute: Callable[[Reconstruction, LossConfig], tf.Tensor]
-    divided_by_scale: bool = False
-
-    def weight_at(self, weight: float, scale: int) -> float:
-        """The weight of the term at scale s, given its full-resolution `weight`."""
-        return weight / scale if self.divided_by_scale else weight
-
-
-# The order of the sum in `total_loss` (eq. 8's order).
-TERMS = {term.name: term for term in (
-    LossTerm("photometric", 0.15, "λ_ph, weight of the masked L1 photometric loss (paper: 0.15).",
-             photometric_term),
-    LossTerm("ssim", 0.85, "λ_ssim, weight of the 1 - SSIM loss (paper: 0.85).", ssim_term),
-    LossTerm("geometric", 0.1, "λ_gc, weight of the geometric consistency loss (paper: 0.1).", geometric_term),
-    LossTerm("smoothness", 0.01, "λ_s at full resolution; scale s uses λ_s / s (paper: 0.01).",
-             smoothness_term, divided_by_scale=True),
-)}
-
-
-@dataclasses.dataclass(frozen=True)
-class LossConfig:
-    """Loss weights and options; the defaults are the paper's ("Implementation Details")."""
-
-    weights: dict = keyed_setting(
-        lambda: {name: term.default_weight for name, term in TERMS.items()},
-        "{}_weight",
-        {name: term.help for name, term in TERMS.items()},
-        lower_bound=0.0,
-    )
-    smoothness_c: float = setting(5.0, "c of the adaptive smoothness weight exp(-c L_ph / σ) (paper: 5).",
-                                  lower_bound=0.0)
-    num_scales: int = setting(4, "Output scales supervised (1, 1/2, 1/4, 1/8).", lower_bound=1,
-                              upper_bound=MAX_SCALES)
-    scale_transform: bool = setting(
-        True, "Real depth D = μ exp(D_rel); --noscale_transform is the paper's 'w/o ST' ablation."
-    )
-
-    def __post_init__(self) -> None:
-        if set(self.weights) != set(TERMS):
-            raise InputError(f"LossConfig.weights needs one weight per term {list(TERMS)}, "
-                             f"got {sorted(self.weights)}")
-        if self.num_scales < 1:
-            raise InputError(f"num_scales must be >= 1, got {self.num_scales}")
+# The function of each term of `TERMS` (rmd_tf.loss_config): its per-sample value [B] of one
+# direction at one scale.
+TERM_FUNCTIONS: dict[str, Callable[[Reconstruction, LossConfig], tf.Tensor]] = {
+    "photometric": photometric_term,
+    "ssim": ssim_term,
+    "geometric": geometric_term,
+    "smoothness": smoothness_term,
+}
+if set(TERM_FUNCTIONS) != set(TERMS):
+    raise ImportError(f"rmd_tf.losses: TERM_FUNCTIONS {sorted(TERM_FUNCTIONS)} must match TERMS {sorted(TERMS)}")
 
 
 # ------------------------------------------------------------------- totals
@@ -368,8 +317,8 @@ def total_loss(
             reconstruction = reconstruct(
                 views[k], views[1 - k], (depths[k], depths[1 - k]), T_source_from_target[k], scale_index
             )
-            for name, term in TERMS.items():
-                scale_terms[name] += term.compute(reconstruction, config)
+            for name in TERMS:
+                scale_terms[name] += TERM_FUNCTIONS[name](reconstruction, config)
             if scale_index == 0 and k == 0:
                 warped = reconstruction.warped
                 outputs = {"depth1": depths[0], "reconstruction1": warped.image, "mask1": warped.mask}

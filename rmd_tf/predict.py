@@ -30,7 +30,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import tensorflow as tf
 from absl import flags, logging
 
 from rmd_tf.cli import run_app
@@ -90,16 +89,20 @@ def load_predictor(path: str | Path, checkpoint: str | None = None):
     path = Path(path)
     if not path.exists():
         raise FormatError(f"{path}: no such model folder")
-    if (path / "saved_model.pb").is_file():
+    saved_model = (path / "saved_model.pb").is_file()
+    if not saved_model and not RunDir(path).is_run():
+        raise FormatError(f"{path}: neither a SavedModel (saved_model.pb) nor a training run ({FLAGS_FILE})")
+    # TensorFlow is imported once the inputs are checked, so `--help` and bad input are instant.
+    import tensorflow as tf  # noqa: PLC0415
+
+    if saved_model:
         try:
             return tf.saved_model.load(str(path))
         except Exception as error:  # TensorFlow raises several types for a bad SavedModel
             raise FormatError(f"{path}: cannot load the SavedModel: {error}") from error
-    from rmd_tf.export.saved_model import DepthExport
-    from rmd_tf.train.restore import load_trained_model
+    from rmd_tf.export.saved_model import DepthExport  # noqa: PLC0415
+    from rmd_tf.train.restore import load_trained_model  # noqa: PLC0415
 
-    if not RunDir(path).is_run():
-        raise FormatError(f"{path}: neither a SavedModel (saved_model.pb) nor a training run ({FLAGS_FILE})")
     model, config = load_trained_model(path, checkpoint)
     return DepthExport(model, config.data.pipeline.height, config.data.pipeline.width)
 
@@ -254,6 +257,8 @@ def sparse_depth_for(key: str, shape: tuple[int, int]) -> np.ndarray | None:
 
 def predict_batch(module, images: np.ndarray, sparse: list[np.ndarray | None]) -> np.ndarray:
     """Depth [B, H, W] of a batch of same-size RGB uint8 images (and their sparse depth or None)."""
+    import tensorflow as tf  # noqa: PLC0415  (loaded already by `load_predictor`)
+
     floats = tf.constant(images.astype(np.float32) / 255.0)
     if sparse[0] is not None:
         out = module.with_sparse_depth(floats, tf.constant(np.stack(sparse)))["depth"]

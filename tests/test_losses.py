@@ -164,14 +164,15 @@ def test_a_zero_weight_takes_its_term_out_of_the_total():
 
 
 def test_a_registered_term_joins_the_total_and_the_terms(monkeypatch):
-    """The README's recipe: one function and one registry entry add a term."""
+    """The README's recipe: one function, its declaration in `TERMS` and its entry in `TERM_FUNCTIONS`."""
 
     def depth_prior_term(reconstruction, config):
         return tf.reduce_mean(tf.abs(reconstruction.relative_depth), axis=[1, 2, 3])
 
     plain, _ = total_and_gradients(loss_inputs(np.random.default_rng(5), relative=0.3))
-    prior = losses.LossTerm("depth_prior", 0.5, "Weight of the |D_rel| prior.", depth_prior_term)
+    prior = losses.LossTerm("depth_prior", 0.5, "Weight of the |D_rel| prior.")
     monkeypatch.setitem(losses.TERMS, "depth_prior", prior)
+    monkeypatch.setitem(losses.TERM_FUNCTIONS, "depth_prior", depth_prior_term)
     config = losses.LossConfig()
     assert config.weights["depth_prior"] == 0.5
     result, gradients = total_and_gradients(loss_inputs(np.random.default_rng(5), relative=0.3), config)

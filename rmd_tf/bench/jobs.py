@@ -19,11 +19,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import keras
-
-from rmd_tf.bench import measure
 from rmd_tf.errors import InputError
-from rmd_tf.model.depth_net import check_input_size
+from rmd_tf.sizes import check_input_size
 
 if TYPE_CHECKING:  # the type only: main imports this module
     from rmd_tf.bench.main import Settings
@@ -121,6 +118,8 @@ def plan_jobs(settings: Settings, has_gpu: bool) -> tuple[list[Job], list[dict]]
 
 def _measure(job: Job, settings: Settings) -> list[dict]:
     """The records of `job`'s measurement (`rmd_tf.bench.measure`), without the memory columns."""
+    from rmd_tf.bench import measure  # noqa: PLC0415  (TensorFlow: imported when a job runs)
+
     s = settings
     if job.part == "peaks":
         chain = s.peak_chain or (GPU_CHAIN if measure.gpus() else CPU_CHAIN)
@@ -139,6 +138,10 @@ def _measure(job: Job, settings: Settings) -> list[dict]:
 
 def run_job(job: Job, settings: Settings) -> list[dict]:
     """Runs `job` in this process; restores the global Keras policy afterwards."""
+    import keras  # noqa: PLC0415  (TensorFlow: imported when a job runs, so `--help` is instant)
+
+    from rmd_tf.bench import measure  # noqa: PLC0415
+
     policy = keras.mixed_precision.global_policy()
     start_peak = measure.peak_rss_mib()
     measure.reset_gpu_memory_peak()

@@ -37,7 +37,6 @@ from pathlib import Path
 from absl import flags, logging
 
 from rmd_tf import config_flags
-from rmd_tf.bench import measure
 from rmd_tf.bench.jobs import (
     CPU_CHAIN,
     GPU_CHAIN,
@@ -51,7 +50,6 @@ from rmd_tf.bench.jobs import (
     run_isolated,
     run_job,
 )
-from rmd_tf.bench.report import CONVENTIONS, add_derived_figures, markdown_table, progress_line
 from rmd_tf.cli import run_app
 from rmd_tf.config_flags import setting
 from rmd_tf.errors import InputError
@@ -161,6 +159,10 @@ def main(argv: Sequence[str], flag_values: flags.FlagValues = FLAGS) -> int:
     if len(argv) > 1:
         raise InputError(f"unexpected arguments: {list(argv[1:])}")
     settings = settings_from_flags(flag_values)
+    # TensorFlow is imported once the flags are checked, so `--help` and flag errors are instant.
+    from rmd_tf.bench import measure  # noqa: PLC0415
+    from rmd_tf.bench.report import CONVENTIONS, add_derived_figures, markdown_table, progress_line  # noqa: PLC0415
+
     if flag_values.job:
         records = run_job(Job.parse(flag_values.job), settings)
         Path(settings.output).write_text(json.dumps({"records": records}), encoding="utf-8")

@@ -15,58 +15,17 @@ Randomness is stateless: the parameters of a pair follow from a seed alone.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Mapping
 from typing import NamedTuple
 
 import tensorflow as tf
 
+from rmd_tf.data.config import AugmentationConfig
 from rmd_tf.errors import InputError
 from rmd_tf.geometry import crop_intrinsics, flip_intrinsics, flip_pose, scale_intrinsics
 
 # The stateless RNG algorithm, fixed so a seed gives the same pairs on every device.
 RNG_ALGORITHM = "philox"
-
-
-@dataclasses.dataclass(frozen=True)
-class AugmentationConfig:
-    """Probabilities and ranges of the augmentation.
-
-    Attributes:
-        flip_probability: chance that a pair is flipped horizontally.
-        scale_crop_probability: chance that a pair is scaled up and cropped; the other pairs
-            are colour-jittered (the paper's 50/50 split). 1.0 scales every pair, 0.0 jitters all.
-        scale_range: (low, high) of the upscaling factor s. Both views are resized by s and
-            cropped back to the training size at the same random offset; s >= 1 so the crop
-            always lies inside the scaled image (no padding that would carry no depth).
-        brightness_range, contrast_range, saturation_range: (low, high) blend factors of
-            torchvision's ColorJitter, as Monodepth2 uses them.
-        hue_delta: the hue is rotated by a fraction of the colour circle in [-delta, delta].
-    """
-
-    flip_probability: float = 0.5
-    scale_crop_probability: float = 0.5
-    scale_range: tuple[float, float] = (1.0, 1.2)
-    brightness_range: tuple[float, float] = (0.8, 1.2)
-    contrast_range: tuple[float, float] = (0.8, 1.2)
-    saturation_range: tuple[float, float] = (0.8, 1.2)
-    hue_delta: float = 0.1
-
-    def __post_init__(self) -> None:
-        for name in ("flip_probability", "scale_crop_probability"):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise InputError(f"{name} must lie in [0, 1], got {value}")
-        ranges = ("scale_range", "brightness_range", "contrast_range", "saturation_range")
-        for name in ranges:
-            low, high = getattr(self, name)
-            if not (math.isfinite(low) and math.isfinite(high) and 0.0 < low <= high):
-                raise InputError(f"{name} must be (low, high), 0 < low <= high: {(low, high)}")
-        if self.scale_range[0] < 1.0:
-            raise InputError(f"scale_range must start at >= 1 (no padding): {self.scale_range}")
-        if not 0.0 <= self.hue_delta <= 0.5:
-            raise InputError(f"hue_delta must lie in [0, 0.5], got {self.hue_delta}")
 
 
 class GeometryParams(NamedTuple):

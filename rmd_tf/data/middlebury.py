@@ -10,7 +10,7 @@ import dataclasses
 
 import numpy as np
 
-from rmd_tf.geometry import pose_matrix
+from rmd_tf.poses import pose_matrix
 
 # Full-resolution calibration of Motorcycle (Middlebury 2014, calib.txt).
 FOCAL = 3979.911

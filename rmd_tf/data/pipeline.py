@@ -33,73 +33,20 @@ import numpy as np
 import tensorflow as tf
 from absl import logging
 
-from rmd_tf.config_flags import setting
 from rmd_tf.data.augment import (
     RNG_ALGORITHM,
-    AugmentationConfig,
     augment_geometry,
     jitter_colour,
     resize_view,
     sample_augmentation,
 )
+from rmd_tf.data.config import SIZE_MULTIPLE, AugmentationConfig, PipelineConfig  # noqa: F401  (re-exported)
 from rmd_tf.data.manifest import Manifest, read_manifest
 from rmd_tf.data.manifest_validation import ManifestError, validate_manifest
 from rmd_tf.errors import InputError
 
-# Sizes must divide by the encoder's total stride.
-SIZE_MULTIPLE = 32
 # Salts that give the index streams and the augmentation their own random streams.
 _INDEX_STREAM, _AUGMENTATION_STREAM = 1, 2
-# Checked when a size flag is parsed (`rmd_tf.config_flags`), and again in `__post_init__`.
-_MULTIPLE_OF_SIZE = (lambda value: value % SIZE_MULTIPLE == 0, f"a multiple of {SIZE_MULTIPLE}")
-
-
-@dataclasses.dataclass(frozen=True)
-class PipelineConfig:
-    """How pairs are sampled, prepared and batched.
-
-    The fields with a help text are `rmd-train` flags as well (`rmd_tf.config_flags`).
-
-    Attributes:
-        height, width: training size (the paper: 256 x 512), multiples of 32.
-        batch_size: pairs per batch; the last partial batch is dropped (static shapes).
-        augment: apply `augmentation`; when False, network images equal the images.
-        augmentation: probabilities and ranges (see `rmd_tf.data.augment`).
-        views_per_scene: when set, each epoch draws this many pairs from every scene (the paper
-            uses 40 per Mannequin Challenge scene): without replacement from scenes that have
-            at least that many, otherwise all of the scene's pairs plus draws with replacement.
-        shuffle: reshuffle the pairs of each manifest every epoch (a full permutation of the
-            record indices, so no shuffle buffer is needed).
-        seed: seeds the index streams, the mixing and the augmentation.
-        repeat: cycle through epochs forever; when False the dataset ends after one epoch.
-        num_parallel_calls: parallelism of the decode + augment map.
-        deterministic: keep the element order under parallelism (content is seeded either way).
-    """
-
-    height: int = setting(256, "Training image height (multiple of 32).", lower_bound=SIZE_MULTIPLE,
-                          validator=_MULTIPLE_OF_SIZE)
-    width: int = setting(512, "Training image width (multiple of 32).", lower_bound=SIZE_MULTIPLE,
-                         validator=_MULTIPLE_OF_SIZE)
-    batch_size: int = setting(12, "View pairs per step over all replicas (paper: 12 pairs = 24 images).",
-                              lower_bound=1)
-    augment: bool = setting(True, "Flip, scale+crop and colour augmentation (paper's recipe).")
-    augmentation: AugmentationConfig = AugmentationConfig()
-    views_per_scene: int | None = None
-    shuffle: bool = True
-    seed: int = setting(0, "Seed of the weights' initialisation and the data pipeline.")
-    repeat: bool = True
-    num_parallel_calls: int = tf.data.AUTOTUNE
-    deterministic: bool = True
-
-    def __post_init__(self) -> None:
-        for name in ("height", "width"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value > 0 and value % SIZE_MULTIPLE == 0):
-                raise InputError(f"{name} must be a positive multiple of {SIZE_MULTIPLE}: {value}")
-        if self.batch_size < 1:
-            raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
-        if self.views_per_scene is not None and self.views_per_scene < 1:
-            raise InputError(f"views_per_scene must be None or >= 1, got {self.views_per_scene}")
 
 
 # ------------------------------------------------------------------ records

@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import tensorflow as tf
 from absl import flags
 
 from rmd_tf import config_flags
@@ -135,6 +134,8 @@ def train_model(run_dir: Path, manifests: list[Path], config: TrainConfig,
 
 def loss_history(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     """(steps, total loss) from the run's TensorBoard scalars, sorted by step (last write wins)."""
+    import tensorflow as tf  # noqa: PLC0415  (imported by training already; `--help` needs none)
+
     values = {}
     for events in sorted(RunDir(run_dir).summaries.glob("events.out.tfevents.*")):
         for event in tf.compat.v1.train.summary_iterator(str(events)):
@@ -303,6 +304,8 @@ def main(argv) -> int:
     lap("train")
     export = export_model(run_dir, root / "exports" / "demo")
     lap("export")
+    import tensorflow as tf  # noqa: PLC0415  (imported by training already; `--help` needs none)
+
     module = tf.saved_model.load(str(export))
     untrained = untrained_module(config)
     trained_results = evaluate_all(benchmarks, module, root / "results" / "trained")

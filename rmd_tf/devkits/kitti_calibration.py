@@ -20,7 +20,7 @@ import numpy as np
 from rmd_tf.devkits.parsing import parse_numbers, rotation_problem
 from rmd_tf.errors import FormatError
 from rmd_tf.fileio import read_text_lines
-from rmd_tf.geometry import pose_matrix
+from rmd_tf.poses import pose_matrix
 
 CAM_TO_CAM = "calib_cam_to_cam.txt"
 VELO_TO_CAM = "calib_velo_to_cam.txt"

@@ -16,8 +16,8 @@ from absl import flags, logging
 
 from rmd_tf.cli import run_app
 from rmd_tf.errors import InputError
-from rmd_tf.export.saved_model import export_saved_model
-from rmd_tf.train.restore import load_trained_model
+from rmd_tf.run_dir import RunDir
+from rmd_tf.train.config import read_run_config
 
 FLAGS = flags.FLAGS
 
@@ -34,6 +34,13 @@ def main(argv) -> int:
         raise InputError(f"unexpected arguments: {argv[1:]}")
     if Path(FLAGS.output_dir).exists():  # checked again when writing; here before the slow model load
         raise InputError(f"export folder {FLAGS.output_dir} exists already; choose a new one or remove it")
+    read_run_config(RunDir(FLAGS.model_dir))  # not a run, or unreadable settings: refused before the import
+    if FLAGS.checkpoint and not Path(FLAGS.checkpoint + ".index").is_file():
+        raise InputError(f"--checkpoint={FLAGS.checkpoint}: no such checkpoint ({FLAGS.checkpoint}.index is missing)")
+    # TensorFlow is imported once the inputs are checked, so `--help` and bad input are instant.
+    from rmd_tf.export.saved_model import export_saved_model  # noqa: PLC0415
+    from rmd_tf.train.restore import load_trained_model  # noqa: PLC0415
+
     model, config = load_trained_model(FLAGS.model_dir, FLAGS.checkpoint or None)
     metadata = {"model_dir": str(FLAGS.model_dir), "scale_transform": config.loss.scale_transform}
     pipeline = config.data.pipeline

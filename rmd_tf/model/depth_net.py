@@ -4,24 +4,14 @@ from __future__ import annotations
 
 import keras
 
-from rmd_tf.errors import InputError
 from rmd_tf.model.encoder import ImageNetNormalization, build_encoder
 from rmd_tf.model.fused_batch_norm import FusedBatchNormalization
+from rmd_tf.sizes import check_input_size
 
 # (name, output channels) of the decoder stages, coarse to fine, per the supplementary table.
 DECODER_STAGES = ((5, 256), (4, 128), (3, 64), (2, 32), (1, 16))
 # The depth heads start almost at zero so that the initial real depth is μ everywhere.
 HEAD_STDDEV = 1e-3  # depth heads start near D_rel = 0
-SIZE_MULTIPLE = 32
-
-
-def check_input_size(height: int, width: int) -> None:
-    """Raises InputError unless both sides are positive multiples of 32."""
-    for name, size in (("height", height), ("width", width)):
-        if size is not None and (size <= 0 or size % SIZE_MULTIPLE):
-            raise InputError(
-                f"input {name} must be a positive multiple of {SIZE_MULTIPLE}, got {size}"
-            )
 
 
 def _conv_bn_relu(x, channels: int, name: str, fused: bool):

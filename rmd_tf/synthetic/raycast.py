@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from rmd_tf.errors import InputError
-from rmd_tf.geometry import invert_pose, pose_matrix
+from rmd_tf.poses import invert_pose, pose_matrix
 
 DEFAULT_FOV_DEG = 60.0
 # Hits closer than this (metres) along a ray are ignored: the ray's own origin.

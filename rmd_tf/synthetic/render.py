@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from rmd_tf.errors import InputError
-from rmd_tf.geometry import pose_matrix
+from rmd_tf.poses import pose_matrix
 from rmd_tf.synthetic.raycast import cast, check_size, default_intrinsics, pixel_rays
 from rmd_tf.synthetic.scenes import Scene, Surface, make_scene
 

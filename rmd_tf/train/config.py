@@ -28,8 +28,8 @@ from absl import flags, logging
 
 from rmd_tf import config_flags
 from rmd_tf.config_flags import setting
-from rmd_tf.data.pipeline import PipelineConfig
-from rmd_tf.losses import LossConfig
+from rmd_tf.data.config import PipelineConfig
+from rmd_tf.loss_config import LossConfig
 from rmd_tf.run_dir import RunDir
 
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")

@@ -21,7 +21,6 @@ from absl import flags, logging
 
 from rmd_tf.cli import run_app
 from rmd_tf.train import config as train_config
-from rmd_tf.train.components import split_cpu
 
 FLAGS = flags.FLAGS
 TRAINING_FAILED_EXIT = 3
@@ -31,6 +30,9 @@ def main(argv) -> int:
     if len(argv) > 1:
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     config = train_config.from_flags()
+    # TensorFlow is imported once the flags are checked, so `--help` and flag errors are instant.
+    from rmd_tf.train.components import split_cpu  # noqa: PLC0415
+
     split_cpu(config.runtime.logical_cpu_devices)
     from rmd_tf.train.trainer import Trainer, TrainingError  # noqa: PLC0415  (after the devices are set up)
 
