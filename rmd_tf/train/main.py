@@ -9,7 +9,8 @@ checkpoint; SIGTERM and SIGINT (Ctrl-C) save a checkpoint at the current step be
 Nothing is written before the flags, the manifests and the model have been checked.
 
 Exit status: 0 finished (max steps or --max_minutes), 1 stopped by SIGTERM or SIGINT (rerun to
-resume), 2 bad input (flags, manifests), 3 training failed (repeated bad steps, unreadable data).
+resume), 2 bad input (flags, manifests), 3 training failed (repeated bad steps, unreadable data),
+4 unexpected error (the one line names the log file with the traceback).
 """
 
 from __future__ import annotations
