@@ -53,7 +53,7 @@ def define_flags() -> None:
                         "Frames to use, one '<date>/<drive> <index> <l|r>' per line; empty: all frames.")
     flags.DEFINE_string("image_ext", ".png", "Image file extension (.png as distributed, .jpg if converted).")
     flags.DEFINE_float("max_epipolar_px", 1.0,
-                       "Matches further than this from the epipolar line (the rectified row) are dropped.")
+                       "Matches further than this from the epipolar line (the rectified row) are dropped.", lower_bound=0.0)
     shared_flags.define_output_flags("kitti")
     shared_flags.define_median_depth_flags()
     flags.mark_flags_as_required(["kitti_root", "output_dir"])

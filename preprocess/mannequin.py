@@ -56,7 +56,7 @@ def define_flags() -> None:
     flags.DEFINE_string("frames_dir", None, "Folder with one sub-folder of extracted frames per clip.")
     flags.DEFINE_enum("frame_naming", "timestamp", ["timestamp", "order"],
                       "Frame files are named by the txt timestamp (µs), or match the txt lines in sorted order.")
-    flags.DEFINE_integer("triangulation_gap", 2, "Frames this many txt lines apart are matched and triangulated.")
+    flags.DEFINE_integer("triangulation_gap", 2, "Frames this many txt lines apart are matched and triangulated.", lower_bound=1)
     flags.DEFINE_bool("full_sfm", False, "Run COLMAP on each clip instead of using the released poses.")
     flags.DEFINE_float("max_epipolar_px", 2.0, "Matches further from their epipolar line are dropped.")
     shared_flags.define_output_flags("mannequin")

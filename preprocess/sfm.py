@@ -33,9 +33,9 @@ VIEWS_FILE = "views.json"
 
 def define_flags() -> None:
     flags.DEFINE_string("input_dir", None, "Folder of scenes: sub-folders of frames and/or video files.")
-    flags.DEFINE_float("video_fps", 5.0, "Frames per second extracted from videos.")
+    flags.DEFINE_float("video_fps", 5.0, "Frames per second extracted from videos.", lower_bound=0.0)
     flags.DEFINE_integer("max_image_size", 640,
-                         "Frames are scaled so that their longer side is at most this (0: keep).")
+                         "Frames are scaled so that their longer side is at most this (0: keep).", lower_bound=0)
     flags.DEFINE_enum("matcher", "auto", ["auto", "exhaustive", "sequential"],
                       "COLMAP matching; auto: sequential for videos and scenes over 50 frames.")
     flags.DEFINE_string("intrinsics", "",
@@ -45,7 +45,7 @@ def define_flags() -> None:
                         "Path, relative to each scene's input folder, of an existing COLMAP sparse "
                         "model (cameras/images/points3D .bin or .txt) to import instead of running SfM.")
     flags.DEFINE_float("min_registered_fraction", 0.5,
-                       "A scene whose reconstruction registers fewer of its frames fails.")
+                       "A scene whose reconstruction registers fewer of its frames fails.", lower_bound=0.0, upper_bound=1.0)
     flags.DEFINE_enum("mapper", "global", ["global", "incremental"],
                       "COLMAP mapper: global (GLOMAP; reliable on street scenes) or incremental.")
     flags.DEFINE_integer("seed", 0, "COLMAP's random seed.")

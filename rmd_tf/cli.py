@@ -75,15 +75,18 @@ def stop_signals() -> Iterator[None]:
 
 
 def tool_name() -> str:
-    """The name the tool was started as (`rmd-train`, or the module for `python -m`)."""
+    """The name the tool was started as: `rmd-train`, or `python -m rmd_tf.train.main`."""
     name = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "rmd_tf"
-    return name[:-3] if name.endswith(".py") else name
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if name.endswith(".py") and spec is not None:
+        return f"python -m {spec.name}"
+    return name
 
 
 def write_traceback_log(error: BaseException) -> Path | None:
     """Writes the command line and `error`'s traceback to a new log file; None if that fails."""
     folder = Path(os.environ.get(LOG_DIR_VARIABLE) or Path(tempfile.gettempdir()) / "rmd_tf_logs")
-    path = folder / f"{tool_name()}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+    path = folder / f"{tool_name().rpartition(' ')[2]}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with path.open("w", encoding="utf-8") as log:
@@ -106,6 +109,8 @@ def reports_errors(main: Callable) -> Callable:
     @functools.wraps(main)
     def wrapped(argv):
         try:
+            if len(argv) > 1:  # no tool takes positional arguments: every input is a flag
+                raise app.UsageError(f"unexpected arguments {argv[1:]}: every input is a --flag (--help lists them)")
             return main(argv)
         except (RmdError, flags.Error, app.UsageError) as error:
             print(f"error: {error}", file=sys.stderr)

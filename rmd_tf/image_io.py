@@ -43,3 +43,29 @@ def read_rgb(path: str | Path) -> np.ndarray:
     elif image.shape[2] == 4:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) / scale
+
+
+# ------------------------------------------------------------- depth files
+# The 16-bit PNG depth convention (KITTI, TUM, rmd-evaluate's folder benchmark): value / scale = metres.
+DEPTH_PNG_SCALE = 1000.0  # millimetres
+UINT16_MAX = 65535
+
+
+def pfm_bytes(depth: np.ndarray) -> bytes:
+    """Float [H, W] as a little-endian one-channel PFM file (rows bottom up, as the format says)."""
+    depth = np.asarray(depth, "<f4")
+    header = f"Pf\n{depth.shape[1]} {depth.shape[0]}\n-1.0\n".encode("ascii")
+    return header + np.flipud(depth).tobytes()
+
+
+def depth_png_bytes(depth: np.ndarray, scale: float = DEPTH_PNG_SCALE) -> tuple[bytes, int]:
+    """Depth [H, W] as a 16-bit PNG of round(depth * scale), and how many pixels were clipped to 65535.
+
+    0 stays 0 (unknown), as the readers take it.
+    """
+    values = np.rint(np.nan_to_num(np.asarray(depth, np.float64) * scale, nan=0.0, posinf=UINT16_MAX))
+    clipped = int(np.count_nonzero(values > UINT16_MAX))
+    ok, png = cv2.imencode(".png", np.clip(values, 0, UINT16_MAX).astype(np.uint16))
+    if not ok:
+        raise FormatError("cannot encode a 16-bit depth PNG")
+    return png.tobytes(), clipped

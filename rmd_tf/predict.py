@@ -36,10 +36,12 @@ from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import IMAGE_SUFFIXES, image_files, is_video, video_frames
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_bytes_atomic
-from rmd_tf.image_io import header_size
+from rmd_tf.image_io import DEPTH_PNG_SCALE, depth_png_bytes, header_size, pfm_bytes
 from rmd_tf.run_dir import FLAGS_FILE, RunDir
 
 FLAGS = flags.FLAGS
+# --depth_format -> the depth file's name after <name>.
+DEPTH_FORMATS = {"npy": ".npy", "png16": ".depth.png", "pfm": ".pfm"}
 PROGRESS_SECONDS = 5.0
 
 
@@ -48,15 +50,22 @@ def define_flags() -> None:
     flags.DEFINE_string("input", None, "An image, a folder of images, or a video file.")
     flags.DEFINE_string("output_dir", None,
                         "Where <name>.npy and <name>.png are written; not the input folder, nor inside it.")
-    flags.DEFINE_integer("batch_size", 4, "Images per inference batch (same-size images are batched).")
+    flags.DEFINE_multi_enum("depth_format", ["npy"], list(DEPTH_FORMATS),
+                            "Depth files per image (repeat the flag for several): npy = <name>.npy float32; "
+                            "png16 = <name>.depth.png, 16-bit, value = depth x --depth_png_scale (millimetres); "
+                            "pfm = <name>.pfm float32. rmd-evaluate's folder benchmark reads all three.")
+    flags.DEFINE_float("depth_png_scale", DEPTH_PNG_SCALE,
+                       "png16: PNG value per depth unit (1000: millimetres; depth above 65.535 m is clipped "
+                       "to 65535, and counted).", lower_bound=1e-9)
+    flags.DEFINE_integer("batch_size", 4, "Images per inference batch (same-size images are batched).", lower_bound=1)
     flags.DEFINE_float("median_depth", None,
                        "μ (finite, > 0): scale the depth to real units (unset: relative depth).")
     flags.DEFINE_string("sparse_depth_file", "",
                         "A .npy [H, W] of sparse depth samples (0 = none) for every image, or a folder "
                         "of <stem>.npy files (frame_<index>.npy for a video); μ = their median.")
-    flags.DEFINE_float("video_fps", 0.0, "Frames per second taken from a video (0: every frame).")
+    flags.DEFINE_float("video_fps", 0.0, "Frames per second taken from a video (0: every frame).", lower_bound=0.0)
     flags.DEFINE_integer("max_image_pixels", 100_000_000,
-                         "Larger images (width x height, read from the header) are refused before decoding.")
+                         "Larger images (width x height, read from the header) are refused before decoding.", lower_bound=1)
     flags.mark_flags_as_required(["model", "input", "output_dir"])
 
 
@@ -277,24 +286,37 @@ def colour_depth(depth: np.ndarray) -> np.ndarray:
     return cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
 
 
-def write_outputs(output_dir: Path, name: str, image: np.ndarray, depth: np.ndarray) -> None:
-    """Writes <name>.npy and <name>.png atomically.
+def write_outputs(output_dir: Path, name: str, image: np.ndarray, depth: np.ndarray) -> int:
+    """Writes <name>.png (the image beside its colour-mapped depth) and the --depth_format files,
+    each atomically.
+
+    Returns:
+        The pixels clipped in the 16-bit PNG (0 without png16).
 
     Raises:
         FormatError: naming the folder when a file cannot be written (full disk, permissions).
     """
-    buffer = io.BytesIO()
-    np.save(buffer, depth.astype(np.float32))
     side_by_side = np.concatenate([cv2.cvtColor(image, cv2.COLOR_RGB2BGR), colour_depth(depth)], axis=1)
     ok, png = cv2.imencode(".png", side_by_side)
     if not ok:
         raise FormatError(f"cannot encode {name}.png")
+    files, clipped = {f"{name}.png": png.tobytes()}, 0
+    for kind in dict.fromkeys(FLAGS.depth_format):
+        if kind == "npy":
+            buffer = io.BytesIO()
+            np.save(buffer, depth.astype(np.float32))
+            files[f"{name}{DEPTH_FORMATS[kind]}"] = buffer.getvalue()
+        elif kind == "png16":
+            files[f"{name}{DEPTH_FORMATS[kind]}"], clipped = depth_png_bytes(depth, FLAGS.depth_png_scale)
+        else:
+            files[f"{name}{DEPTH_FORMATS[kind]}"] = pfm_bytes(depth)
     try:
         output_dir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
-        write_bytes_atomic(output_dir / f"{name}.npy", buffer.getvalue())
-        write_bytes_atomic(output_dir / f"{name}.png", png.tobytes())
+        for file_name, content in files.items():
+            write_bytes_atomic(output_dir / file_name, content)
     except OSError as error:
         raise FormatError(f"{output_dir}: cannot write the outputs of {name}: {error}") from error
+    return clipped
 
 
 def duration(seconds: float) -> str:
@@ -332,14 +354,14 @@ def main(argv) -> int:
     check_predictor(module)
     video = is_video(source)
     progress = Progress(video_frame_count(source) if video else len(files), estimated=video)
-    done, failed, pending = 0, [], []
+    done, failed, pending, clipped = 0, [], [], 0
 
     def flush():
-        nonlocal done
+        nonlocal done, clipped
         if pending:
             depths = predict_batch(module, np.stack([f.image for f, _ in pending]), [s for _, s in pending])
             for (frame, _), depth in zip(pending, depths):
-                write_outputs(output_dir, frame.name, frame.image, depth)
+                clipped += write_outputs(output_dir, frame.name, frame.image, depth)
             done += len(pending)
             pending.clear()
             progress.update(done, len(failed))
@@ -360,6 +382,9 @@ def main(argv) -> int:
     flush()
     elapsed = duration(time.monotonic() - progress.start)
     print(f"{done} image(s) written to {output_dir}, {len(failed)} failed, in {elapsed}")
+    if clipped:
+        logging.warning("png16: %d pixels deeper than %.3f units were clipped to 65535; the .npy/.pfm keep them "
+                        "(or lower --depth_png_scale)", clipped, 65535 / FLAGS.depth_png_scale)
     for error in failed:
         print(f"failed: {error}", file=sys.stderr)
     return 1 if failed or not done else 0

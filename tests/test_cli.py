@@ -2,13 +2,26 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 from absl import app, flags
 
-from rmd_tf.cli import BAD_INPUT_EXIT, parse_flags, reports_errors
+from rmd_tf.cli import (
+    BAD_INPUT_EXIT,
+    LOG_DIR_VARIABLE,
+    STOPPED_EXIT,
+    UNEXPECTED_EXIT,
+    Stopped,
+    parse_flags,
+    reports_errors,
+    stop_signals,
+)
 from rmd_tf.errors import FormatError
 
 
@@ -34,6 +47,48 @@ def test_project_and_usage_errors_are_one_line_and_exit_2(error, capsys):
 
     assert reports_errors(main)(["tool"]) == BAD_INPUT_EXIT
     assert capsys.readouterr().err == f"error: {error}\n"
+
+
+def test_an_unexpected_error_is_one_line_naming_a_log_with_the_traceback(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv(LOG_DIR_VARIABLE, str(tmp_path / "logs"))
+
+    def main(argv):
+        raise RuntimeError("a bug\nover two lines")
+
+    assert reports_errors(main)(["tool"]) == UNEXPECTED_EXIT
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith("error: unexpected RuntimeError: a bug over two lines; the traceback is in ")
+    log = Path(err.split("the traceback is in ")[1].split(". Please")[0])
+    assert log.parent == tmp_path / "logs"
+    text = log.read_text()
+    assert "Traceback (most recent call last)" in text and 'raise RuntimeError("a bug' in text
+
+
+def test_os_errors_naming_a_file_stray_arguments_and_ctrl_c_are_one_line(tmp_path, capsys):
+    def write_into_a_file(argv):
+        (tmp_path / "a_file").write_text("x")
+        (tmp_path / "a_file" / "out.txt").write_text("y")
+
+    assert reports_errors(write_into_a_file)(["tool"]) == BAD_INPUT_EXIT
+    assert capsys.readouterr().err == f"error: {tmp_path / 'a_file' / 'out.txt'}: Not a directory\n"
+    assert reports_errors(lambda argv: 0)(["tool", "stray"]) == BAD_INPUT_EXIT
+    assert capsys.readouterr().err.startswith("error: unexpected arguments ['stray']")
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    assert reports_errors(interrupted)(["tool"]) == STOPPED_EXIT
+    assert capsys.readouterr().err.startswith("stopped by SIGINT; ")
+
+
+def test_stop_signals_turn_a_signal_into_stopped_and_restore_the_handlers():
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Stopped) as stopped, stop_signals():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises here
+    assert stopped.value.signal_name == "SIGTERM"
+    assert signal.getsignal(signal.SIGTERM) is before
 
 
 def test_a_console_tool_refuses_a_bad_flag_with_exit_2_and_no_traceback():

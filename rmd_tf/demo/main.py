@@ -22,6 +22,7 @@ defaults (`DEMO_OVERRIDES`); --seed seeds the rendered scenes too.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -29,7 +30,7 @@ import numpy as np
 from absl import flags
 
 from rmd_tf import config_flags
-from rmd_tf.cli import run_app
+from rmd_tf.cli import Stopped, run_app, stop_signals
 from rmd_tf.demo import figures
 from rmd_tf.demo.workspace import (
     KINDS,
@@ -90,15 +91,15 @@ TRAINING_NOTES = {
 def define_flags() -> None:
     flags.DEFINE_string("workspace", "rmd_demo", "Workspace folder (created; a rerun continues in it).")
     flags.DEFINE_float("minutes", DEMO_TRAINING.schedule.max_minutes,
-                       "Training time limit in minutes (0: until --max_steps).")
+                       "Training time limit in minutes (0: until --max_steps).", lower_bound=0.0)
     config_flags.define_flags(DEMO_TRAINING, only=TRAINING_FLAGS, notes=TRAINING_NOTES)
-    flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per depth range.")
-    flags.DEFINE_integer("sequences", 3, "Moving-camera sequences per depth range.")
-    flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.")
-    flags.DEFINE_integer("test_scenes", 6, "Held-out test scenes per depth range.")
-    flags.DEFINE_integer("render_height", 192, "Height of the rendered raw images (preprocessing works on them).")
-    flags.DEFINE_integer("render_width", 256, "Width of the rendered raw images.")
-    flags.DEFINE_integer("examples", 2, "Test images per range in figures/examples.png.")
+    flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per depth range.", lower_bound=1)
+    flags.DEFINE_integer("sequences", 3, "Moving-camera sequences per depth range.", lower_bound=1)
+    flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.", lower_bound=2)
+    flags.DEFINE_integer("test_scenes", 6, "Held-out test scenes per depth range.", lower_bound=1)
+    flags.DEFINE_integer("render_height", 192, "Height of the rendered raw images (preprocessing works on them).", lower_bound=32)
+    flags.DEFINE_integer("render_width", 256, "Width of the rendered raw images.", lower_bound=32)
+    flags.DEFINE_integer("examples", 2, "Test images per range in figures/examples.png.", lower_bound=0)
 
 
 def training_config() -> TrainConfig:
@@ -273,6 +274,23 @@ def main(argv) -> int:
     if len(argv) > 1:
         raise InputError(f"unexpected arguments: {argv[1:]}")
     config = training_config()  # checked before anything is rendered or written
+    if config.runtime.encoder_weights.lower() == "imagenet":  # offline: refused now, not after rendering
+        from rmd_tf.model.encoder import check_imagenet_weights  # noqa: PLC0415  (TensorFlow)
+
+        check_imagenet_weights()
+    # SIGTERM or Ctrl-C: every stage writes its outputs before marking itself done, so a stop
+    # anywhere keeps the finished stages (training saves a checkpoint) and a rerun goes on.
+    with stop_signals():
+        try:
+            return run_demo(config)
+        except Stopped as stop:
+            print(f"[rmd-demo] stopped by {stop.signal_name}; finished stages are kept: rerun the same "
+                  "command to continue", file=sys.stderr, flush=True)
+            return 1
+
+
+def run_demo(config: TrainConfig) -> int:
+    """The demo's stages (module docstring), each skipped when a previous run finished it."""
     size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
                     FLAGS.render_height, FLAGS.render_width)
     root = Path(FLAGS.workspace)
@@ -298,8 +316,8 @@ def main(argv) -> int:
     run_dir = root / "runs" / "demo"
     training = train_model(run_dir, [manifests["stereo"], manifests["video"]], config)
     if training.get("stopped"):
-        print(f"[rmd-demo] training was stopped (SIGTERM) at step {training['step']}; its checkpoint is "
-              "saved: rerun the same command to continue", flush=True)
+        print(f"[rmd-demo] training was stopped by {training.get('stopped_by', 'a signal')} at step "
+              f"{training['step']}; its checkpoint is saved: rerun the same command to continue", flush=True)
         return 1
     lap("train")
     export = export_model(run_dir, root / "exports" / "demo")

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from absl import flags, logging
 
-from rmd_tf.cli import run_app
+from rmd_tf.cli import Stopped, run_app, stop_signals
 from rmd_tf.errors import FormatError, InputError, RmdError
 from rmd_tf.evaluation.benchmarks import (
     BENCHMARKS,
@@ -59,10 +59,10 @@ def define_flags() -> None:
     flags.DEFINE_list("data_dir", [], "One data folder per benchmark (same order), or one root holding "
                       "<root>/<benchmark> folders. middlebury needs none.")
     flags.DEFINE_string("output_dir", None, "Where the CSV, JSON and Markdown results are written.")
-    flags.DEFINE_integer("batch_size", 8, "Images per inference batch (consecutive same-size images).")
+    flags.DEFINE_integer("batch_size", 8, "Images per inference batch (consecutive same-size images).", lower_bound=1)
     flags.DEFINE_boolean("skip_bad", False, "Record bad images/benchmarks and evaluate the rest, "
                          "instead of stopping at the first.")
-    flags.DEFINE_integer("limit", 0, "Evaluate only the first N images of each benchmark (0: all).")
+    flags.DEFINE_integer("limit", 0, "Evaluate only the first N images of each benchmark (0: all).", lower_bound=0)
     flags.DEFINE_boolean("median_scaling", True, "Scale each prediction to the ground truth's median "
                          "(the paper's protocol). Without it the served depth is scored as it is, which is "
                          "meaningful only for a w/o-ST model, whose exp(D_rel) is in metres.")
@@ -80,10 +80,10 @@ def define_flags() -> None:
     flags.DEFINE_string("nyu_mat_file", "nyu_depth_v2_labeled.mat", "NYUv2 labeled file in the NYU folder.")
     flags.DEFINE_string("nyu_splits_file", "splits.mat", "NYUv2 splits file in the NYU folder.")
     flags.DEFINE_list("tum_sequences", [], "TUM sequence folders (default: the dynamic-objects sequences).")
-    flags.DEFINE_integer("tum_stride", 1, "Evaluate every N-th associated TUM frame.")
+    flags.DEFINE_integer("tum_stride", 1, "Evaluate every N-th associated TUM frame.", lower_bound=1)
     flags.DEFINE_float("folder_png_scale", 1000.0, "folder benchmark: 16-bit PNG value per metre.")
-    flags.DEFINE_float("folder_min_depth", 1e-3, "folder benchmark: smallest ground-truth depth evaluated (m).")
-    flags.DEFINE_float("folder_max_depth", 0.0, "folder benchmark: largest depth evaluated (m; 0: no cap).")
+    flags.DEFINE_float("folder_min_depth", 1e-3, "folder benchmark: smallest ground-truth depth evaluated (m).", lower_bound=0.0)
+    flags.DEFINE_float("folder_max_depth", 0.0, "folder benchmark: largest depth evaluated (m; 0: no cap).", lower_bound=0.0)
     flags.mark_flags_as_required(["model", "benchmark", "output_dir"])
 
 
@@ -206,37 +206,54 @@ def open_benchmarks(keys: list[str], folders: list[Path | None]) -> tuple[dict[s
     return opened, failed
 
 
+def evaluate_one(key: str, benchmark: Benchmark, predict, output_dir: Path, results: list[BenchmarkResult],
+                 failed: dict[str, str], labels: tuple[str, str, str], header: str) -> BenchmarkResult:
+    """Evaluates one benchmark, writes its outputs and the job's (still incomplete) summary."""
+    try:
+        result = evaluate_benchmark(benchmark, predict, FLAGS.batch_size, FLAGS.skip_bad, FLAGS.limit,
+                                    ProgressLine(key))
+    except RmdError as error:
+        write_job_outputs(output_dir, results, {**failed, key: str(error)}, False, labels, header)
+        raise
+    write_benchmark_outputs(result, output_dir)
+    mean = result.mean or {}
+    print(f"{key}: {len(result.scores)}/{result.total} images, abs_rel "
+          f"{mean.get('abs_rel', float('nan')):.4f}, rmse {mean.get('rmse', float('nan')):.4f}, "
+          f"{len(result.failures)} failed")
+    write_job_outputs(output_dir, [*results, result], failed, False, labels, header)
+    return result
+
+
 def main(argv) -> int:
     if len(argv) > 1:
         raise InputError(f"unexpected arguments: {argv[1:]}")
     keys = list(dict.fromkeys(FLAGS.benchmark))
     for key in keys:
         benchmark_class(key)
+    output_dir = Path(FLAGS.output_dir)
+    if output_dir.exists() and not output_dir.is_dir():
+        raise InputError(f"--output_dir={output_dir} is a file, not a folder")
     benchmarks, failed = open_benchmarks(keys, data_dirs(keys, FLAGS.data_dir))
     from rmd_tf.predict import check_predictor, load_predictor
 
     module = load_predictor(FLAGS.model, FLAGS.checkpoint or None)
     check_predictor(module)
     predict = serving_predictor(module)
-    output_dir = Path(FLAGS.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     labels = (FLAGS.method_name, FLAGS.supervision, FLAGS.training_set or training_set_label(Path(FLAGS.model)))
     header = f"Model: `{FLAGS.model}`; evaluated {time.strftime('%Y-%m-%d %H:%M')}."
-    results = []
-    for key, benchmark in benchmarks.items():
+    results, key = [], "the first benchmark"
+    with stop_signals():
         try:
-            result = evaluate_benchmark(benchmark, predict, FLAGS.batch_size, FLAGS.skip_bad, FLAGS.limit,
-                                        ProgressLine(key))
-        except RmdError as error:
-            write_job_outputs(output_dir, results, {**failed, key: str(error)}, False, labels, header)
-            raise
-        write_benchmark_outputs(result, output_dir)
-        results.append(result)
-        mean = result.mean or {}
-        print(f"{key}: {len(result.scores)}/{result.total} images, abs_rel "
-              f"{mean.get('abs_rel', float('nan')):.4f}, rmse {mean.get('rmse', float('nan')):.4f}, "
-              f"{len(result.failures)} failed")
-        write_job_outputs(output_dir, results, failed, False, labels, header)
+            for key, benchmark in benchmarks.items():
+                results.append(evaluate_one(key, benchmark, predict, output_dir, results, failed, labels, header))
+        except Stopped as stop:  # the benchmarks finished so far are written; this one is not
+            write_job_outputs(output_dir, results, {**failed, key: f"stopped by {stop.signal_name}"}, False, labels,
+                              header)
+            print(f"stopped by {stop.signal_name} during {key}: the benchmarks finished before it are in "
+                  f"{output_dir / 'summary.json'} (\"complete\": false); rerun the same command to evaluate "
+                  "again", file=sys.stderr)
+            return 1
     write_job_outputs(output_dir, results, failed, True, labels, header)
     print(f"results in {output_dir} (results.md, summary.json, <benchmark>/per_image.csv)")
     anything_failed = failed or any(r.failures for r in results)

@@ -48,6 +48,26 @@ def resolve_weights(weights: str | None) -> str | None:
     return path
 
 
+def _resnet50(weights: str | None, input_shape: tuple) -> keras.Model:
+    try:
+        return keras.applications.ResNet50(include_top=False, weights=weights, input_shape=input_shape)
+    except Exception as error:  # Keras raises a bare Exception when the download fails
+        if weights != "imagenet":
+            raise
+        raise InputError(
+            "could not load the ImageNet ResNet50 weights (no network?). Put "
+            "resnet50_weights_tf_dim_ordering_tf_kernels_notop.h5 into ~/.keras/models/ (or "
+            "$KERAS_HOME/models/), or pass --encoder_weights=PATH (a local weights file) or "
+            f"--encoder_weights=none (README: 'ImageNet weights on a machine without network access'). ({' '.join(str(error).split())})"
+        ) from error
+
+
+def check_imagenet_weights() -> None:
+    """Loads (or downloads once) the ImageNet weights into a tiny ResNet50: InputError when they
+    cannot be had, so a long job can refuse at its start rather than at its training stage."""
+    _resnet50("imagenet", (32, 32, 3))
+
+
 def build_encoder(weights: str | None = None, fused_batch_norm: bool = True) -> keras.Model:
     """ResNet50 (v1, include_top=False) returning [econv1, ..., econv5].
 
@@ -60,9 +80,7 @@ def build_encoder(weights: str | None = None, fused_batch_norm: bool = True) -> 
         A Keras model from normalised images [B, H, W, 3] to five feature maps
         at 1/2, 1/4, 1/8, 1/16 and 1/32 resolution (64, 256, 512, 1024, 2048 channels).
     """
-    backbone = keras.applications.ResNet50(
-        include_top=False, weights=resolve_weights(weights), input_shape=(None, None, 3)
-    )
+    backbone = _resnet50(resolve_weights(weights), (None, None, 3))
     skips = [backbone.get_layer(name).output for name in SKIP_LAYERS]
     encoder = keras.Model(backbone.input, skips, name="resnet50_encoder")
     return with_fused_batch_norm(encoder) if fused_batch_norm else encoder

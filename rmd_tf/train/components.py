@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 
 import keras
 import tensorflow as tf
@@ -13,7 +12,7 @@ from rmd_tf.data.manifest import read_manifest
 from rmd_tf.data.pipeline import make_dataset
 from rmd_tf.errors import InputError
 from rmd_tf.model import build_relative_depthnet, synchronize_batch_norm
-from rmd_tf.train.config import DataConfig, OptimizerConfig, RuntimeConfig, TrainConfig
+from rmd_tf.train.config import DataConfig, OptimizerConfig, RuntimeConfig, TrainConfig, check_manifests_exist
 from rmd_tf.train.schedule import paper_learning_rate
 
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -73,16 +72,7 @@ def build_model(config: TrainConfig, strategy: tf.distribute.Strategy) -> keras.
     weights = encoder_weights(config.runtime.encoder_weights)
     size = (config.data.pipeline.height, config.data.pipeline.width)
     with strategy.scope():
-        try:
-            model = build_relative_depthnet(size, weights)
-        except (OSError, ValueError) as error:
-            if weights != "imagenet":
-                raise
-            raise InputError(
-                "could not load the ImageNet ResNet50 weights (no network?). Put "
-                "resnet50_weights_tf_dim_ordering_tf_kernels_notop.h5 into ~/.keras/models/, "
-                f"or pass --encoder_weights=PATH or --encoder_weights=none. ({error})"
-            ) from error
+        model = build_relative_depthnet(size, weights)  # InputError when 'imagenet' cannot be had
         if strategy.num_replicas_in_sync > 1:
             synchronize_batch_norm(model)
     return model
@@ -128,13 +118,6 @@ def total_steps(config: TrainConfig) -> int:
     if schedule.max_steps > 0:
         return schedule.max_steps
     return schedule.epochs * max(1, math.ceil(pairs_per_epoch(config.data) / config.data.pipeline.batch_size))
-
-
-def check_manifests_exist(config: DataConfig) -> None:
-    """Refuses a manifest path that names no file (InputError naming it)."""
-    for path in config.manifests:
-        if not os.path.isfile(path):
-            raise InputError(f"manifest {path} does not exist")
 
 
 def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:

@@ -30,6 +30,7 @@ from rmd_tf import config_flags
 from rmd_tf.config_flags import setting
 from rmd_tf.data.config import PipelineConfig
 from rmd_tf.loss_config import LossConfig
+from rmd_tf.errors import InputError
 from rmd_tf.run_dir import RunDir
 
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
@@ -90,7 +91,9 @@ class RuntimeConfig:
     """Where and how the network runs."""
 
     encoder_weights: str = setting(
-        "imagenet", "ResNet50 weights: imagenet (needs ~/.keras/models/ or network), none, or a file path."
+        "imagenet", "ResNet50 weights: imagenet (needs ~/.keras/models/ or network), none, or a file path.",
+        validator=(lambda value: value.lower() in ("", "none", "imagenet") or os.path.isfile(os.path.expanduser(value)),
+                   "imagenet, none, or the path of an existing ResNet50 weights file"),
     )
     precision: str = setting(
         "auto", "float32 | mixed_bfloat16 | mixed_float16 | auto (fp16 on GPUs, bf16 on CPUs with AMX/AVX512-BF16).",
@@ -158,6 +161,24 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
 def from_flags(flag_values: flags.FlagValues = flags.FLAGS) -> TrainConfig:
     """The TrainConfig of the parsed flags."""
     return config_flags.from_flags(TrainConfig, flag_values)
+
+
+def check_manifests_exist(config: DataConfig) -> None:
+    """Refuses a manifest path that names no file (InputError naming it)."""
+    for path in config.manifests:
+        if not os.path.isfile(path):
+            raise InputError(f"manifest {path} does not exist")
+
+
+def check_before_start(config: TrainConfig) -> None:
+    """The checks that need no TensorFlow, made before it is imported: the manifests exist, the run
+    folder is a folder and a run already there has readable settings (InputError/FormatError)."""
+    check_manifests_exist(config.data)
+    run = RunDir(config.run.model_dir)
+    if run.path.exists() and not run.path.is_dir():
+        raise InputError(f"--model_dir={run.path} is a file, not a run folder")
+    if run.flags_file.exists():
+        read_run_config(run)
 
 
 def read_run_config(run: RunDir) -> TrainConfig:

@@ -31,6 +31,7 @@ def main(argv) -> int:
     if len(argv) > 1:
         raise flags.Error(f"unexpected arguments: {argv[1:]}")
     config = train_config.from_flags()
+    train_config.check_before_start(config)
     # TensorFlow is imported once the flags are checked, so `--help` and flag errors are instant.
     from rmd_tf.train.components import split_cpu  # noqa: PLC0415
 

@@ -29,7 +29,7 @@ from rmd_tf.losses import TERMS
 from rmd_tf.run_dir import RunDir
 from rmd_tf.train import components
 from rmd_tf.train.batch_norm import recalibrate_batch_norm
-from rmd_tf.train.config import TrainConfig, differences, read_run_config, resolved_settings, write_run_config
+from rmd_tf.train.config import TrainConfig, check_before_start, differences, read_run_config, resolved_settings, write_run_config
 from rmd_tf.train.step import TrainStep, loss_from_outputs, network_input, split_views
 
 # Signals that stop a run with a checkpoint at the current step (preemption, Ctrl-C).
@@ -78,7 +78,7 @@ class Trainer:
         the checkpoint to resume from and the data pipeline (a project error refuses the run)."""
         config, runtime, run = self.config, self.config.runtime, self.config.run
         pipeline = config.data.pipeline
-        components.check_manifests_exist(config.data)
+        check_before_start(config)
         self.precision = components.choose_precision(runtime.precision)
         keras.mixed_precision.set_global_policy(self.precision)
         keras.utils.set_random_seed(pipeline.seed)

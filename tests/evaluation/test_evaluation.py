@@ -233,3 +233,71 @@ def test_cli_evaluates_several_benchmarks_and_skips_bad_files(run_dir, own_data,
     missing = evaluate_cli(f"--model={run_dir}", "--benchmark=folder", f"--data_dir={tmp_path / 'nowhere'}",
                            f"--output_dir={tmp_path / 'eval2'}")
     assert missing.returncode == 2 and "nowhere: no such data folder" in missing.stderr
+
+
+# A child `rmd-evaluate` whose model is a stand-in that answers at once on small images and, on
+# Middlebury's large one, waits for the parent's Ctrl-C (no TensorFlow: the test takes seconds).
+STOPPED_EVALUATION = """
+import sys, time
+import numpy as np
+import rmd_tf.evaluation.main as evaluation
+import rmd_tf.predict as predict
+
+predict.load_predictor = lambda path, checkpoint=None: object()
+predict.check_predictor = lambda module: None
+
+def serving_predictor(module):
+    def run(images):
+        if images.shape[1] > 100:
+            print("WAITING", flush=True)
+            time.sleep(120)
+        return np.full(images.shape[:3], 3.0, np.float32)
+    return run
+
+evaluation.serving_predictor = serving_predictor
+sys.argv = ["rmd-evaluate", *sys.argv[1:]]
+evaluation.run()
+"""
+
+
+@pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
+def test_a_stopped_evaluation_keeps_the_finished_benchmarks_and_exits_1(own_data, tmp_path, signal_name):
+    import signal
+
+    folder, _ = own_data
+    out = tmp_path / "eval"
+    child = subprocess.Popen(
+        [sys.executable, "-c", STOPPED_EVALUATION, "--model=unused", "--benchmark=folder,middlebury",
+         f"--data_dir={folder}", f"--output_dir={out}", "--training_set=none"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in child.stdout:
+        if line.startswith("WAITING"):
+            break
+    child.send_signal(getattr(signal, signal_name))
+    stdout, stderr = child.communicate(timeout=60)
+    assert child.returncode == 1, stderr
+    assert "Traceback" not in stderr
+    stop_lines = [line for line in stderr.splitlines() if line.startswith("stopped by")]
+    assert len(stop_lines) == 1 and stop_lines[0].startswith(f"stopped by {signal_name} during middlebury")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is False
+    assert [b["benchmark"] for b in summary["benchmarks"]] == ["folder"]
+    assert summary["benchmarks_failed"] == [{"benchmark": "middlebury", "reason": f"stopped by {signal_name}"}]
+    assert (out / "folder" / "per_image.csv").is_file() and not (out / "middlebury").exists()
+    assert (out / "results.md").read_text().startswith("**Incomplete")
+
+
+def test_depth_png_bytes_round_to_millimetres_keep_unknown_and_count_the_clipped(tmp_path):
+    from rmd_tf.image_io import depth_png_bytes
+
+    depth = np.array([[0.0, 1.2344], [65.535, 70.0]], np.float32)
+    content, clipped = depth_png_bytes(depth)
+    assert clipped == 1
+    (tmp_path / "d.png").write_bytes(content)
+    np.testing.assert_allclose(read_depth_file_png(tmp_path / "d.png"), [[0.0, 1.234], [65.535, 65.535]], atol=1e-6)
+
+
+def read_depth_file_png(path):
+    from rmd_tf.evaluation.benchmarks.folder import read_depth_file
+
+    return read_depth_file(path, 1000.0)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 from predict_helpers import cli, png_header_only
+from rmd_tf.evaluation.benchmarks.folder import read_depth_file
 
 from rmd_tf.export.saved_model import export_saved_model
 from rmd_tf.model import build_relative_depthnet
@@ -114,14 +115,15 @@ def test_predict_on_a_folder_with_a_corrupt_file(exported, tmp_path, rng):
     before = {path.name: path.read_bytes() for path in images.iterdir()}
     out = tmp_path / "out"
     result = cli("rmd_tf.predict", f"--model={exported[0]}", f"--input={images}", f"--output_dir={out}",
-                 "--median_depth=3.0", "--batch_size=2")
+                 "--median_depth=3.0", "--batch_size=2", "--depth_format=npy", "--depth_format=png16",
+                 "--depth_format=pfm")
     assert result.returncode == 1, result.stderr[-2000:]
     assert "Traceback" not in result.stderr
     failed = [line for line in result.stderr.splitlines() if line.startswith("failed: ")]
     assert len(failed) == 2 and "c.png: not a readable image" in failed[0]
     assert "huge.png: 20000x20000 pixels (400 MP) is over --max_image_pixels=100000000" in failed[1]
-    assert sorted(p.name for p in out.iterdir()) == ["a.jpg.npy", "a.jpg.png", "a.png.npy", "a.png.png",
-                                                     "b.jpg.npy", "b.jpg.png"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        f"{stem}{suffix}" for stem in ("a.jpg", "a.png", "b.jpg") for suffix in (".npy", ".png", ".depth.png", ".pfm"))
     assert {path.name: path.read_bytes() for path in images.iterdir()} == before
     assert "/5 images (" in result.stdout and "left" in result.stdout  # progress: total and time left
     assert "3 image(s) written" in result.stdout and "2 failed" in result.stdout
@@ -129,6 +131,9 @@ def test_predict_on_a_folder_with_a_corrupt_file(exported, tmp_path, rng):
     assert depth.shape == (48, 80) and depth.dtype == np.float32 and np.all(depth > 0)
     assert not np.array_equal(depth, np.load(out / "a.jpg.npy"))  # two images, two outputs
     assert cv2.imread(str(out / "a.png.png")).shape == (48, 160, 3)  # input | depth
+    # The other depth formats, read back as rmd-evaluate's folder benchmark reads them.
+    np.testing.assert_array_equal(read_depth_file(out / "a.png.pfm", 1000.0), depth)
+    np.testing.assert_allclose(read_depth_file(out / "a.png.depth.png", 1000.0), depth, atol=0.5e-3)
 
 
 @pytest.mark.slow  # the README's Tests section lists the slow tests

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from rmd_tf.errors import FormatError
+from rmd_tf.image_io import pfm_bytes
 from rmd_tf.evaluation.benchmarks.base import (
     Benchmark,
     Protocol,
@@ -62,9 +63,7 @@ def read_pfm(path: Path) -> np.ndarray:
 
 def write_pfm(path: Path, depth: np.ndarray) -> None:
     """Writes float [H, W] as a little-endian one-channel PFM (the inverse of read_pfm)."""
-    depth = np.asarray(depth, "<f4")
-    header = f"Pf\n{depth.shape[1]} {depth.shape[0]}\n-1.0\n".encode("ascii")
-    Path(path).write_bytes(header + np.flipud(depth).tobytes())
+    Path(path).write_bytes(pfm_bytes(depth))
 
 
 def read_depth_file(path: Path, png_scale: float) -> np.ndarray:
