@@ -21,16 +21,19 @@ import dataclasses
 import json
 import os
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
 from absl import logging
 
 from rmd_tf.data.manifest import Manifest, PairRecord, write_manifest
-from rmd_tf.errors import FormatError
+from rmd_tf.errors import FormatError, RmdError
 from rmd_tf.fileio import write_text_atomic
 
 RESULT_FILE = "result.json"
+# A failed scene's traceback, when the failure was not a known problem (an RmdError names its cause).
+ERROR_LOG = "error.log"
 MANIFEST_FILE = "manifest.json"
 REPORT_FILE = "report.json"
 
@@ -112,6 +115,21 @@ def _load_finished(path: Path) -> SceneResult | None:
     return result if result.status == "done" else None
 
 
+def _failure_reason(error: Exception, scene_dir: Path) -> str:
+    """The one-line reason a scene failed. A known problem (RmdError) names its cause; anything
+    else also leaves its traceback in <scene>/error.log, named in the reason, instead of the log."""
+    reason = f"{type(error).__name__}: {' '.join(str(error).split())}"
+    if isinstance(error, RmdError):
+        return reason
+    log = scene_dir / ERROR_LOG
+    try:
+        log.write_text("".join(traceback.format_exception(type(error), error, error.__traceback__)), encoding="utf-8")
+    except OSError:
+        logging.exception("%s failed", scene_dir.name)
+        return reason
+    return f"{reason} (traceback in {log})"
+
+
 def run_scenes(
     output_dir: str | Path,
     scenes: list[str],
@@ -138,15 +156,15 @@ def run_scenes(
             results.append(finished)
             continue
         scene_dir.mkdir(parents=True, exist_ok=True)
+        (scene_dir / ERROR_LOG).unlink(missing_ok=True)  # from an earlier failed attempt
         start = time.monotonic()
         logging.info("[%d/%d] %s: processing", number, len(scenes), scene)
         try:
             result = process(scene, scene_dir)
         except Exception as error:  # one broken scene must not stop the others
-            logging.exception("%s failed", scene)
-            result = SceneResult(scene, status="failed", reason=f"{type(error).__name__}: {error}")
+            result = SceneResult(scene, status="failed", reason=_failure_reason(error, scene_dir))
         write_text_atomic(result_path, json.dumps(result.to_json(), indent=1))
-        logging.info(
+        (logging.warning if result.status == "failed" else logging.info)(
             "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs)%s",
             number,
             len(scenes),

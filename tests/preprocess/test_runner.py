@@ -97,3 +97,23 @@ def test_exit_status_is_1_when_any_scene_failed():
     done = runner.SceneResult("a")
     assert runner.exit_status([done, done]) == 0
     assert runner.exit_status([done, runner.SceneResult("b", "failed", "too few points")]) == 1
+
+
+def test_a_failed_scene_is_one_line_and_an_unexpected_failure_keeps_its_traceback_in_a_file(tmp_path, caplog):
+    def process(scene, scene_dir):
+        if scene == "known":
+            raise FormatError(f"{scene_dir}/x.png: not a readable image")
+        raise RuntimeError("a bug")
+
+    with caplog.at_level(logging.INFO):
+        results = runner.run_scenes(tmp_path, ["known", "bug"], process, "sfm")
+    known, bug = results
+    assert known.status == bug.status == "failed"
+    assert known.reason.startswith("FormatError: ") and "x.png: not a readable image" in known.reason
+    assert not (tmp_path / "scenes" / "known" / runner.ERROR_LOG).exists()
+    log = tmp_path / "scenes" / "bug" / runner.ERROR_LOG
+    assert bug.reason == f"RuntimeError: a bug (traceback in {log})"
+    assert "Traceback (most recent call last)" in log.read_text() and 'raise RuntimeError("a bug")' in log.read_text()
+    assert "Traceback" not in caplog.text
+    failed_lines = [r for r in caplog.records if "failed in" in r.getMessage()]
+    assert len(failed_lines) == 2 and all(r.levelno == logging.WARNING for r in failed_lines)
