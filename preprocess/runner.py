@@ -116,18 +116,15 @@ def _load_finished(path: Path) -> SceneResult | None:
 
 
 def _failure_reason(error: Exception, scene_dir: Path) -> str:
-    """The one-line reason a scene failed. A known problem (RmdError) names its cause; anything
-    else also leaves its traceback in <scene>/error.log, named in the reason, instead of the log."""
-    reason = f"{type(error).__name__}: {' '.join(str(error).split())}"
-    if isinstance(error, RmdError):
-        return reason
-    log = scene_dir / ERROR_LOG
-    try:
-        log.write_text("".join(traceback.format_exception(type(error), error, error.__traceback__)), encoding="utf-8")
-    except OSError:
-        logging.exception("%s failed", scene_dir.name)
-        return reason
-    return f"{reason} (traceback in {log})"
+    """The one-line reason a scene failed (its result's and report.json's). A known problem
+    (RmdError) names its cause; anything else also leaves its traceback in <scene>/error.log."""
+    if not isinstance(error, RmdError):
+        try:
+            (scene_dir / ERROR_LOG).write_text(
+                "".join(traceback.format_exception(type(error), error, error.__traceback__)), encoding="utf-8")
+        except OSError:
+            logging.exception("%s failed", scene_dir.name)
+    return f"{type(error).__name__}: {' '.join(str(error).split())}"
 
 
 def run_scenes(
@@ -165,7 +162,7 @@ def run_scenes(
             result = SceneResult(scene, status="failed", reason=_failure_reason(error, scene_dir))
         write_text_atomic(result_path, json.dumps(result.to_json(), indent=1))
         (logging.warning if result.status == "failed" else logging.info)(
-            "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs)%s",
+            "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs)%s%s",
             number,
             len(scenes),
             scene,
@@ -175,6 +172,7 @@ def run_scenes(
             result.num_images,
             len(result.pairs),
             f": {result.reason}" if result.reason else "",
+            f" (traceback in {scene_dir / ERROR_LOG})" if (scene_dir / ERROR_LOG).is_file() else "",
         )
         results.append(result)
     write_outputs(output_dir, results, dataset)

@@ -112,7 +112,8 @@ def test_a_failed_scene_is_one_line_and_an_unexpected_failure_keeps_its_tracebac
     assert known.reason.startswith("FormatError: ") and "x.png: not a readable image" in known.reason
     assert not (tmp_path / "scenes" / "known" / runner.ERROR_LOG).exists()
     log = tmp_path / "scenes" / "bug" / runner.ERROR_LOG
-    assert bug.reason == f"RuntimeError: a bug (traceback in {log})"
+    assert bug.reason == "RuntimeError: a bug"
+    assert "bug: failed in " in caplog.text and f"RuntimeError: a bug (traceback in {log})" in caplog.text
     assert "Traceback (most recent call last)" in log.read_text() and 'raise RuntimeError("a bug")' in log.read_text()
     assert "Traceback" not in caplog.text
     failed_lines = [r for r in caplog.records if "failed in" in r.getMessage()]
