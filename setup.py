@@ -33,6 +33,7 @@ setup(
         "scipy>=1.11",  # MATLAB v5 files (Make3D, NYU splits)
         "h5py>=3.9",  # MATLAB v7.3 files (the NYUv2 labeled set)
         "tensorboard>=2.21",  # tf.summary needs it; tensorflow-cpu does not bring it
+        "apache-beam>=2.78,<3",  # the preprocessing jobs run on Beam (preprocess.engine)
     ],
     extras_require={
         "cpu": ["tensorflow-cpu" + TENSORFLOW],

@@ -25,7 +25,8 @@ from absl import flags, logging
 
 from preprocess import shared_flags
 from preprocess.median_depth import median_depth
-from preprocess.runner import SceneResult, exit_status, link_root, run_scenes
+from preprocess import engine
+from preprocess.runner import SceneResult, exit_status, link_root
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.data.manifest import PairRecord
@@ -56,6 +57,7 @@ def define_flags() -> None:
                        "Matches further than this from the epipolar line (the rectified row) are dropped.", lower_bound=0.0)
     shared_flags.define_output_flags("kitti")
     shared_flags.define_median_depth_flags()
+    shared_flags.define_engine_flags()
     flags.mark_flags_as_required(["kitti_root", "output_dir"])
 
 
@@ -129,19 +131,23 @@ def main(argv) -> int:
     output_dir = Path(FLAGS.output_dir)
     link_root(output_dir, root, LINK_NAME)
     logging.info("%d drive(s), %d frame(s)", len(frames), sum(map(len, frames.values())))
-    scene_to_drive = {drive.replace("/", "__"): drive for drive in frames}
-    results = run_scenes(
-        output_dir,
-        list(scene_to_drive),
-        lambda scene, _: process_drive(scene_to_drive[scene], root, frames[scene_to_drive[scene]]),
-        FLAGS.dataset,
-    )
+    units = {drive.replace("/", "__"): (drive, frames[drive]) for drive in frames}
+    settings = shared_flags.engine_settings()
+    job = engine.job_spec("preprocess.kitti", "process_unit", output_dir, settings)
+    results = engine.run_units(units, job, FLAGS.dataset, settings)
     return exit_status(results)
+
+
+def process_unit(scene: str, scene_dir: Path, payload: tuple[str, list[int]]) -> SceneResult:
+    """One unit of the job (`preprocess.engine`): a drive and its frame indices."""
+    del scene, scene_dir
+    drive, indices = payload
+    return process_drive(drive, Path(FLAGS.kitti_root), indices)
 
 
 def run() -> None:
     """Console entry point `rmd-kitti`."""
-    run_app(main, define_flags)
+    run_app(main, define_flags, passthrough=engine.keep_beam_args)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ from absl import flags, logging
 
 from preprocess import colmap, shared_flags
 from preprocess.pairs import scene_result
-from preprocess.runner import SceneResult, exit_status, link_root, run_scenes
+from preprocess import engine
+from preprocess.runner import SceneResult, exit_status, link_root
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import image_files, read_bgr
@@ -61,6 +62,7 @@ def define_flags() -> None:
     flags.DEFINE_float("max_epipolar_px", 2.0, "Matches further from their epipolar line are dropped.")
     shared_flags.define_output_flags("mannequin")
     shared_flags.define_median_depth_flags()
+    shared_flags.define_engine_flags()
     shared_flags.define_pair_flags()
     flags.mark_flags_as_required(["clips_dir", "frames_dir", "output_dir"])
 
@@ -150,18 +152,15 @@ def main(argv) -> int:
     link_root(output_dir, frames_dir, LINK_NAME)
     by_scene = {clip.stem: clip for clip in clips}
     logging.info("%d clip(s)", len(by_scene))
-    results = run_scenes(
-        output_dir,
-        list(by_scene),
-        lambda scene, scene_dir: process_clip(scene, scene_dir, by_scene[scene]),
-        FLAGS.dataset,
-    )
+    settings = shared_flags.engine_settings()
+    job = engine.job_spec("preprocess.mannequin", "process_clip", output_dir, settings)
+    results = engine.run_units(by_scene, job, FLAGS.dataset, settings)
     return exit_status(results)
 
 
 def run() -> None:
     """Console entry point `rmd-mannequin`."""
-    run_app(main, define_flags)
+    run_app(main, define_flags, passthrough=engine.keep_beam_args)
 
 
 if __name__ == "__main__":

@@ -103,7 +103,7 @@ def _record_from_json(item: object, where: str) -> PairRecord:
     return PairRecord.from_json(item, where)
 
 
-def _load_finished(path: Path) -> SceneResult | None:
+def load_finished(path: Path) -> SceneResult | None:
     """The scene's earlier result when it is done; None (the scene is redone) otherwise."""
     try:
         result = SceneResult.from_json(json.loads(path.read_text(encoding="utf-8")), str(path))
@@ -115,7 +115,7 @@ def _load_finished(path: Path) -> SceneResult | None:
     return result if result.status == "done" else None
 
 
-def _failure_reason(error: Exception, scene_dir: Path) -> str:
+def failure_reason(error: Exception, scene_dir: Path) -> str:
     """The one-line reason a scene failed (its result's and report.json's). A known problem
     (RmdError) names its cause; anything else also leaves its traceback in <scene>/error.log."""
     if not isinstance(error, RmdError):
@@ -139,7 +139,7 @@ def run_scenes(
     the other scenes still run.
     """
     output_dir = Path(output_dir)
-    earlier = {scene: _load_finished(output_dir / "scenes" / scene / RESULT_FILE) for scene in scenes}
+    earlier = {scene: load_finished(output_dir / "scenes" / scene / RESULT_FILE) for scene in scenes}
     if any(finished is None for finished in earlier.values()):
         for name in (MANIFEST_FILE, REPORT_FILE):
             (output_dir / name).unlink(missing_ok=True)
@@ -159,7 +159,7 @@ def run_scenes(
         try:
             result = process(scene, scene_dir)
         except Exception as error:  # one broken scene must not stop the others
-            result = SceneResult(scene, status="failed", reason=_failure_reason(error, scene_dir))
+            result = SceneResult(scene, status="failed", reason=failure_reason(error, scene_dir))
         write_text_atomic(result_path, json.dumps(result.to_json(), indent=1))
         (logging.warning if result.status == "failed" else logging.info)(
             "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs)%s%s",

@@ -20,7 +20,8 @@ from absl import app, flags, logging
 
 from preprocess import colmap, frames, shared_flags
 from preprocess.pairs import PairCriteria, scene_result
-from preprocess.runner import SceneResult, exit_status, run_scenes
+from preprocess import engine
+from preprocess.runner import SceneResult, exit_status
 from rmd_tf.cli import run_app
 from rmd_tf.devkits.frames import is_video
 from rmd_tf.errors import FormatError, InputError
@@ -51,6 +52,7 @@ def define_flags() -> None:
     flags.DEFINE_integer("seed", 0, "COLMAP's random seed.")
     shared_flags.define_output_flags("sfm")
     shared_flags.define_median_depth_flags()
+    shared_flags.define_engine_flags()
     shared_flags.define_pair_flags()
     flags.mark_flags_as_required(["input_dir", "output_dir"])
 
@@ -148,18 +150,15 @@ def main(argv) -> int:
     if not scenes:
         raise FormatError(f"{input_dir}: no scene (no image folder, no video)")
     logging.info("%d scene(s) under %s", len(scenes), input_dir)
-    results = run_scenes(
-        FLAGS.output_dir,
-        list(scenes),
-        lambda scene, scene_dir: process_scene(scene, scene_dir, scenes[scene]),
-        FLAGS.dataset,
-    )
+    settings = shared_flags.engine_settings()
+    job = engine.job_spec("preprocess.sfm", "process_scene", FLAGS.output_dir, settings)
+    results = engine.run_units(dict(scenes), job, FLAGS.dataset, settings)
     return exit_status(results)
 
 
 def run() -> None:
     """Console entry point `rmd-sfm`."""
-    run_app(main, define_flags)
+    run_app(main, define_flags, passthrough=engine.keep_beam_args)
 
 
 if __name__ == "__main__":

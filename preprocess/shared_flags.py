@@ -56,3 +56,17 @@ def define_pair_flags() -> None:
 def pair_criteria() -> PairCriteria:
     """The pair criteria given on the command line."""
     return config_flags.from_flags(PairCriteria, FLAGS)
+
+
+def define_engine_flags() -> None:
+    """--num_workers and --unit_timeout_s (`preprocess.engine.EngineSettings`)."""
+    from preprocess.engine import EngineSettings  # noqa: PLC0415  (the engine imports the runner)
+
+    config_flags.define_flags(EngineSettings, FLAGS, skip_defined=True)
+
+
+def engine_settings():
+    """The engine settings given on the command line."""
+    from preprocess.engine import EngineSettings  # noqa: PLC0415
+
+    return config_flags.from_flags(EngineSettings, FLAGS)

@@ -39,6 +39,8 @@ HELP_ARGS = ("--help", "-help", "-h", "-?", "--helpshort", "-helpshort")
 FULL_HELP_ARGS = ("--helpfull", "-helpfull")
 LOG_DIR_VARIABLE = "RMD_TF_LOG_DIR"
 _HELP_WIDTH = 100
+# The flags the running tool defined (`run_app`), e.g. for handing them to worker processes.
+defined_flags: list[str] = []
 
 
 class Stopped(BaseException):  # noqa: N818  (a stop, not an error)
@@ -202,11 +204,23 @@ def print_help(doc: str | None, flag_values: flags.FlagValues, own: list[str], f
     print("\n" + textwrap.fill(status, _HELP_WIDTH))
 
 
-def run_app(main: Callable, define_flags: Callable[[], None], flag_values: flags.FlagValues = flags.FLAGS) -> None:
-    """Defines the app's flags, answers `--help`, then runs `main` under absl with the convention above."""
+def _unknown_flags(arguments: list[str], flag_values: flags.FlagValues) -> list[str]:
+    names = [a[2:].split("=", 1)[0] for a in arguments if a.startswith("--") and len(a) > 2]
+    return [n for n in names if n not in flag_values and not (n.startswith("no") and n[2:] in flag_values)]
+
+
+def run_app(main: Callable, define_flags: Callable[[], None], flag_values: flags.FlagValues = flags.FLAGS,
+            passthrough: Callable[[list[str]], list[str]] | None = None) -> None:
+    """Defines the app's flags, answers `--help`, then runs `main` under absl with the convention above.
+
+    Args:
+        passthrough: takes argv, keeps the arguments meant for another parser (Beam's pipeline
+            options) and returns the rest; called only when argv holds flags the app does not define.
+    """
     before = set(flag_values)
     define_flags()
     own = [name for name in flag_values if name not in before and flag_values[name].name == name]
+    defined_flags[:] = own
     arguments = sys.argv[1:]
     if "--" in arguments:
         arguments = arguments[: arguments.index("--")]
@@ -214,4 +228,6 @@ def run_app(main: Callable, define_flags: Callable[[], None], flag_values: flags
     if wants_full or any(a in HELP_ARGS for a in arguments):
         print_help(sys.modules[main.__module__].__doc__, flag_values, own, wants_full)
         sys.exit(DONE_EXIT)
+    if passthrough is not None and _unknown_flags(arguments, flag_values):
+        sys.argv = passthrough(sys.argv)
     app.run(reports_errors(main), flags_parser=lambda argv: parse_flags(argv, flag_values))

@@ -156,7 +156,9 @@ def test_importing_the_written_model_reproduces_the_manifest(sfm_run):
 def test_a_rerun_skips_finished_scenes(sfm_run):
     root, _, _, intrinsics = sfm_run
     before = (root / "out" / "scenes" / "indoor" / "result.json").stat().st_mtime_ns
+    failed_before = (root / "out" / "scenes" / "blank" / "result.json").stat().st_mtime_ns
     result = run_sfm(f"--input_dir={root / 'input'}", f"--output_dir={root / 'out'}", f"--intrinsics={intrinsics}")
-    assert "finished before, skipped" in result.stderr
+    assert "indoor: finished before, skipped" in result.stderr
     assert (root / "out" / "scenes" / "indoor" / "result.json").stat().st_mtime_ns == before
-    assert "blank: processing" in result.stderr  # failed scenes are redone
+    assert "1 to run" in result.stderr  # failed scenes are redone
+    assert (root / "out" / "scenes" / "blank" / "result.json").stat().st_mtime_ns != failed_before

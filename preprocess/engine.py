@@ -1,0 +1,325 @@
+"""The execution engine of the preprocessing jobs: one unit of work per element of an Apache Beam pipeline.
+
+A unit is a scene (a frame folder, a video, a Mannequin Challenge clip) or a KITTI drive. Each
+unit runs in a child process of its own (`run_isolated`), so a unit that raises, hangs past
+--unit_timeout_s or crashes its process (a segfault in a native library) is recorded as failed
+with its reason while the others finish. The child writes the unit's result.json atomically,
+exactly as the sequential runner did, so a rerun skips the finished units and redoes the others,
+and a job killed mid-run loses at most the units in flight. The driver then merges every result
+into manifest.json and report.json (`preprocess.runner.write_outputs`).
+
+By default the pipeline runs on Beam's DirectRunner with --num_workers worker processes on this
+machine; any Beam pipeline option (`--runner=DataflowRunner --project=...`, `--runner=FlinkRunner`)
+given on the command line goes to Beam unchanged (`split_beam_args`). --num_workers=0 runs the
+units in this process, one after the other, without Beam (for a debugger).
+
+A child process rebuilds the job's flags from their serialized values (`JobSpec.flag_args`), so
+the unit functions read FLAGS as they do in one process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import multiprocessing
+import os
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from absl import flags, logging
+
+from preprocess.runner import (
+    ERROR_LOG,
+    MANIFEST_FILE,
+    REPORT_FILE,
+    RESULT_FILE,
+    SceneResult,
+    failure_reason,
+    load_finished,
+    write_outputs,
+)
+from rmd_tf import cli
+from rmd_tf.config_flags import setting
+from rmd_tf.fileio import write_text_atomic
+
+FLAGS = flags.FLAGS
+PROGRESS_EVERY_S = 10.0
+# Beam pipeline options given on the command line (`split_beam_args`), for `run_units`.
+BEAM_ARGS: list[str] = []
+
+
+@dataclasses.dataclass(frozen=True)
+class EngineSettings:
+    """How the units run: one flag per field (`rmd_tf.config_flags`)."""
+
+    num_workers: int = setting(
+        os.cpu_count() or 1,
+        "Worker processes of Beam's local DirectRunner (default: this machine's cores); 0 runs the units "
+        "in this process without Beam. With --runner=... the runner's own options size the job.",
+        lower_bound=0)
+    unit_timeout_s: float = setting(
+        0.0, "A unit (scene, clip, drive) still running after this many seconds is stopped and recorded as "
+        "failed (0: no limit).", lower_bound=0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class JobSpec:
+    """What a worker needs to run one unit of the job: picklable, no open resources.
+
+    Attributes:
+        app_module: the app's module; its `define_flags()` defines the flags `flag_args` sets.
+        flag_args: the app's own flags as `--name=value`, as the driver parsed them.
+        process: the name of the app module's function (unit name, unit folder, payload) -> SceneResult
+            (a name, not the function: a worker imports the module, whatever `__main__` is there).
+        output_dir: the job's output folder (units write <output_dir>/scenes/<unit>/).
+        timeout_s: --unit_timeout_s (0: none).
+    """
+
+    app_module: str
+    flag_args: tuple[str, ...]
+    process: str
+    output_dir: str
+    timeout_s: float = 0.0
+
+
+def job_spec(app_module: str, process: str, output_dir: str | Path, settings: EngineSettings) -> JobSpec:
+    """The JobSpec of the running app, its flags (`rmd_tf.cli.defined_flags`) as parsed here."""
+    flag_args = [line for name in cli.defined_flags if FLAGS[name].value is not None
+                 for line in FLAGS[name].serialize().splitlines() if line]
+    return JobSpec(app_module, tuple(flag_args), process, str(output_dir), settings.unit_timeout_s)
+
+
+def keep_beam_args(argv: list[str]) -> list[str]:
+    """`rmd_tf.cli.run_app`'s passthrough: Beam's options go to `BEAM_ARGS`, the rest back to absl."""
+    kept, BEAM_ARGS[:] = split_beam_args(argv)
+    return kept
+
+
+# --------------------------------------------------------------- one unit
+def _unit_dir(job: JobSpec, name: str) -> Path:
+    return Path(job.output_dir) / "scenes" / name
+
+
+def _write_result(unit_dir: Path, result: SceneResult) -> None:
+    write_text_atomic(unit_dir / RESULT_FILE, json.dumps(result.to_json(), indent=1))
+
+
+def _child_main(job: JobSpec, name: str, payload: Any) -> None:
+    """The unit's own process: the job's flags, the unit, its result.json."""
+    module = importlib.import_module(job.app_module)
+    if not FLAGS.is_parsed():
+        module.define_flags()
+        FLAGS(["unit", *job.flag_args])
+    unit_dir = _unit_dir(job, name)
+    try:
+        result = getattr(module, job.process)(name, unit_dir, payload)
+    except Exception as error:  # noqa: BLE001  (recorded in result.json: one unit must not stop the others)
+        result = SceneResult(name, status="failed", reason=failure_reason(error, unit_dir))
+    _write_result(unit_dir, result)
+
+
+def run_isolated(job: JobSpec, name: str, payload: Any) -> str:
+    """Runs one unit in a child process; returns its status. Always leaves a result.json behind."""
+    unit_dir = _unit_dir(job, name)
+    unit_dir.mkdir(parents=True, exist_ok=True)
+    for stale in (RESULT_FILE, ERROR_LOG):  # from an earlier attempt that did not finish
+        (unit_dir / stale).unlink(missing_ok=True)
+    child = multiprocessing.get_context("spawn").Process(target=_child_main, args=(job, name, payload),
+                                                         name=f"unit {name}")
+    child.start()
+    child.join(job.timeout_s or None)
+    if child.is_alive():
+        child.kill()
+        child.join()
+        _write_result(unit_dir, SceneResult(name, status="failed",
+                                            reason=f"timed out after {job.timeout_s:g} s (--unit_timeout_s)"))
+    elif not (unit_dir / RESULT_FILE).is_file():
+        code = child.exitcode
+        how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+        _write_result(unit_dir, SceneResult(name, status="failed",
+                                            reason=f"the unit's process ended with {how} before writing its result"))
+    result = load_finished(unit_dir / RESULT_FILE)
+    return "done" if result is not None else "failed"
+
+
+def _run_inline(job: JobSpec, name: str, payload: Any) -> str:
+    """--num_workers=0: the unit in this process (no isolation, no timeout; for a debugger)."""
+    unit_dir = _unit_dir(job, name)
+    unit_dir.mkdir(parents=True, exist_ok=True)
+    (unit_dir / ERROR_LOG).unlink(missing_ok=True)
+    try:
+        result = getattr(importlib.import_module(job.app_module), job.process)(name, unit_dir, payload)
+    except Exception as error:  # noqa: BLE001  (recorded in result.json)
+        result = SceneResult(name, status="failed", reason=failure_reason(error, unit_dir))
+    _write_result(unit_dir, result)
+    return result.status
+
+
+# ------------------------------------------------------------------ Beam
+def split_beam_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(argv without the Beam pipeline options, those options): every --flag Beam's own parser knows.
+
+    The app's flags are left to absl, so an unknown flag is still refused by name.
+    """
+    parser = _beam_parser()
+    known = {option for action in parser._actions for option in action.option_strings}  # noqa: SLF001
+    kept, beam = [argv[0]], []
+    for argument in argv[1:]:
+        name = argument.split("=", 1)[0]
+        (beam if name in known and name.startswith("--") else kept).append(argument)
+    return kept, beam
+
+
+def _import_quietly(module: str):
+    """Imports a Beam module without the warnings its optional cloud clients log at import."""
+    import logging as python_logging  # noqa: PLC0415
+
+    root = python_logging.getLogger()
+    level = root.level
+    root.setLevel(python_logging.ERROR)
+    try:
+        return importlib.import_module(module)
+    finally:
+        root.setLevel(level)
+
+
+def _beam_parser() -> argparse.ArgumentParser:
+    PipelineOptions = _import_quietly("apache_beam.options.pipeline_options").PipelineOptions  # noqa: N806
+
+    parser = argparse.ArgumentParser(add_help=False)
+    seen, stack = set(), list(PipelineOptions.__subclasses__())
+    while stack:
+        options = stack.pop()
+        if options in seen:
+            continue
+        seen.add(options)
+        stack.extend(options.__subclasses__())
+        try:
+            options._add_argparse_args(parser)  # noqa: SLF001  (how Beam itself collects them)
+        except argparse.ArgumentError:  # an option two classes declare
+            continue
+    return parser
+
+
+def pipeline_options(settings: EngineSettings, beam_args: Sequence[str]):
+    """Beam's options: the given ones, else the DirectRunner with --num_workers processes."""
+    PipelineOptions = _import_quietly("apache_beam.options.pipeline_options").PipelineOptions  # noqa: N806
+
+    args = list(beam_args)
+    if not any(a.startswith("--runner") for a in args):
+        args += ["--runner=DirectRunner", "--direct_running_mode=multi_processing",
+                 f"--direct_num_workers={settings.num_workers}"]
+    if not any(a.startswith("--default_sdk_harness_log_level") for a in args):
+        args.append("--default_sdk_harness_log_level=ERROR")  # the workers' own chatter
+    return PipelineOptions(args)
+
+
+def _run_on_beam(job: JobSpec, pending: list[tuple[str, Any]], settings: EngineSettings,
+                 beam_args: Sequence[str]) -> None:
+    import logging as python_logging  # noqa: PLC0415
+
+    beam = _import_quietly("apache_beam")
+    python_logging.getLogger("apache_beam").setLevel(python_logging.ERROR)  # progress is ours
+
+    class ProcessUnit(beam.DoFn):
+        def __init__(self, spec: JobSpec):
+            self.spec = spec
+
+        def process(self, element):
+            name, payload = element
+            yield name, run_isolated(self.spec, name, payload)
+
+    with beam.Pipeline(options=pipeline_options(settings, beam_args)) as pipeline:
+        _ = (pipeline
+             | "Units" >> beam.Create(pending)
+             | "Spread" >> beam.Reshuffle()
+             | "Process" >> beam.ParDo(ProcessUnit(job)))
+
+
+class _Progress(threading.Thread):
+    """Logs units done, failed, rate and ETA every PROGRESS_EVERY_S from the results written so far."""
+
+    def __init__(self, job: JobSpec, names: list[str]):
+        super().__init__(daemon=True, name="progress")
+        self.job, self.names, self.finished = job, names, threading.Event()
+        self.start_time = time.monotonic()
+
+    def counts(self) -> tuple[int, int]:
+        done = failed = 0
+        for name in self.names:
+            path = _unit_dir(self.job, name) / RESULT_FILE
+            if path.is_file():
+                done, failed = (done + 1, failed) if load_finished(path) is not None else (done, failed + 1)
+        return done, failed
+
+    def run(self) -> None:
+        while not self.finished.wait(PROGRESS_EVERY_S):
+            self.log()
+
+    def log(self) -> None:
+        done, failed = self.counts()
+        elapsed = time.monotonic() - self.start_time
+        rate = (done + failed) / elapsed if elapsed > 0 else 0.0
+        left = len(self.names) - done - failed
+        eta = f"{left / rate:.0f} s" if rate > 0 else "unknown"
+        logging.info("units: %d done, %d failed, %d to go of %d; %.3f units/s, ETA %s",
+                     done, failed, left, len(self.names), rate, eta)
+
+
+def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: EngineSettings,
+              beam_args: Sequence[str] = ()) -> list[SceneResult]:
+    """Runs every unit not finished before, then writes manifest.json and report.json.
+
+    Args:
+        units: unit name (its folder under scenes/) -> payload for `job.process`, in report order.
+        job: what runs a unit (`job_spec`).
+        dataset: the manifest's data-set name.
+        settings: --num_workers and --unit_timeout_s.
+        beam_args: Beam pipeline options from the command line (default: `BEAM_ARGS`).
+
+    Returns:
+        Every unit's result, in the order of `units`.
+    """
+    output_dir = Path(job.output_dir)
+    earlier = {name: load_finished(_unit_dir(job, name) / RESULT_FILE) for name in units}
+    pending = [(name, payload) for name, payload in units.items() if earlier[name] is None]
+    for name in units:
+        if earlier[name] is not None:
+            logging.info("%s: finished before, skipped", name)
+    logging.info("%d unit(s): %d finished before, %d to run", len(units), len(units) - len(pending), len(pending))
+    if pending:
+        for name in (MANIFEST_FILE, REPORT_FILE):
+            (output_dir / name).unlink(missing_ok=True)
+        progress = _Progress(job, [name for name, _ in pending])
+        progress.start()
+        try:
+            if settings.num_workers == 0 and not beam_args:
+                for name, payload in pending:
+                    logging.info("%s: %s", name, _run_inline(job, name, payload))
+            else:
+                _run_on_beam(job, pending, settings, beam_args or BEAM_ARGS)
+        finally:
+            progress.finished.set()
+            progress.log()
+    results = []
+    for name in units:
+        path = _unit_dir(job, name) / RESULT_FILE
+        result = earlier[name] or _read_any(path, name)
+        if result.status != "done":
+            logging.warning("%s: failed: %s", name, result.reason)
+        results.append(result)
+    write_outputs(output_dir, results, dataset)
+    return results
+
+
+def _read_any(path: Path, name: str) -> SceneResult:
+    """A unit's result, done or failed; a failed one when the file is missing or unreadable."""
+    try:
+        return SceneResult.from_json(json.loads(path.read_text(encoding="utf-8")), str(path))
+    except (OSError, ValueError, TypeError) as error:
+        return SceneResult(name, status="failed", reason=f"no readable {RESULT_FILE}: {error}")

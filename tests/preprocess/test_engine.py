@@ -1,0 +1,165 @@
+"""The Beam engine of the preprocessing jobs (`preprocess.engine`): isolation, resumption, same results.
+
+The fault tests run a stand-in job (`FAKE_APP`, a module written for the test) on Beam's
+DirectRunner with two worker processes: units that finish, raise, hang or crash their process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from preprocess import engine
+from preprocess.runner import ERROR_LOG, REPORT_FILE, RESULT_FILE
+
+FAKE_APP = '''
+import os, time
+from absl import flags
+from preprocess.runner import SceneResult
+
+FLAGS = flags.FLAGS
+
+def define_flags():
+    flags.DEFINE_string("marker", "", "Must reach every unit's process.")
+
+def process(name, unit_dir, payload):
+    (unit_dir / f"ran.{os.getpid()}").write_text(FLAGS.marker)
+    if FLAGS.marker != "from-the-driver":
+        raise RuntimeError(f"the flags did not reach the unit: {FLAGS.marker!r}")
+    if payload == "raises":
+        raise RuntimeError("broken unit")
+    if payload == "hangs":
+        time.sleep(600)
+    if payload == "crashes":
+        os._exit(3)
+    if payload == "slow":
+        time.sleep(1.5)
+    return SceneResult(name, num_images=1, num_used=1)
+'''
+
+
+@pytest.fixture
+def fake_app(tmp_path, monkeypatch) -> Path:
+    """The stand-in app's module, importable by this process, Beam's workers and the units' processes."""
+    folder = tmp_path / "app"
+    folder.mkdir()
+    (folder / "fake_app.py").write_text(FAKE_APP)
+    monkeypatch.syspath_prepend(str(folder))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")])))
+    return folder
+
+
+def runs(output: Path, unit: str) -> int:
+    return len(list((output / "scenes" / unit).glob("ran.*")))
+
+
+def test_a_unit_that_raises_hangs_or_crashes_fails_alone_and_a_rerun_redoes_only_it(fake_app, tmp_path):
+    output = tmp_path / "out"
+    job = engine.JobSpec("fake_app", ("--marker=from-the-driver",), "process", str(output), timeout_s=12.0)
+    settings = engine.EngineSettings(num_workers=2, unit_timeout_s=12.0)
+    units = {"ok1": "ok", "raises": "raises", "hangs": "hangs", "crashes": "crashes", "ok2": "ok"}
+    results = engine.run_units(units, job, "fake", settings)
+    by_name = {r.scene: r for r in results}
+    assert [r.scene for r in results] == list(units)  # report order, whatever order the workers ran them in
+    assert by_name["ok1"].status == by_name["ok2"].status == "done"
+    assert by_name["raises"].reason == "RuntimeError: broken unit"
+    assert "Traceback" in (output / "scenes" / "raises" / ERROR_LOG).read_text()
+    assert by_name["hangs"].reason == "timed out after 12 s (--unit_timeout_s)"
+    assert by_name["crashes"].reason == "the unit's process ended with exit status 3 before writing its result"
+    report = json.loads((output / REPORT_FILE).read_text())
+    assert report["scenes_done"] == 2 and set(report["scenes_failed"]) == {"raises", "hangs", "crashes"}
+    # Two different processes ran the units (two workers, each unit in its own child).
+    assert len({p.name for u in units for p in (output / "scenes" / u).glob("ran.*")}) == len(units)
+
+    fixed = {**units, "raises": "ok", "hangs": "ok", "crashes": "ok"}
+    again = engine.run_units(fixed, job, "fake", settings)
+    assert all(r.status == "done" for r in again)
+    assert [runs(output, u) for u in units] == [1, 2, 2, 2, 1]  # only the failed ones ran again
+    assert not (output / "scenes" / "raises" / ERROR_LOG).exists()
+
+
+DRIVER = '''
+import sys
+from preprocess import engine
+job = engine.JobSpec("fake_app", ("--marker=from-the-driver",), "process", sys.argv[1])
+units = {f"unit{i}": "slow" for i in range(6)}
+engine.run_units(units, job, "fake", engine.EngineSettings(num_workers=1))
+'''
+
+
+def test_a_job_killed_mid_run_resumes_and_loses_at_most_the_units_in_flight(fake_app, tmp_path):
+    output = tmp_path / "out"
+    driver = subprocess.Popen([sys.executable, "-c", DRIVER, str(output)], start_new_session=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(output.glob(f"scenes/*/{RESULT_FILE}")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    os.killpg(driver.pid, signal.SIGKILL)  # the driver, Beam's workers and the units' processes
+    driver.wait(timeout=60)
+    finished = {p.parent.name for p in output.glob(f"scenes/*/{RESULT_FILE}")}
+    assert finished and len(finished) < 6
+    assert not (output / REPORT_FILE).exists()
+    rerun = subprocess.run([sys.executable, "-c", DRIVER, str(output)], capture_output=True, text=True,
+                           timeout=300, check=False)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    report = json.loads((output / REPORT_FILE).read_text())
+    assert report["scenes_done"] == 6
+    for unit in finished:
+        assert runs(output, unit) == 1, unit  # finished before the kill: not run again
+
+
+def test_beam_options_are_told_apart_from_the_apps_flags():
+    kept, beam = engine.split_beam_args(["rmd-sfm", "--input_dir=x", "--runner=DataflowRunner", "--project=p",
+                                         "--region=europe-west1", "--temp_location=gs://bucket/tmp",
+                                         "--no_such_flag=1"])
+    assert kept == ["rmd-sfm", "--input_dir=x", "--no_such_flag=1"]  # absl refuses the unknown one by name
+    assert beam == ["--runner=DataflowRunner", "--project=p", "--region=europe-west1",
+                    "--temp_location=gs://bucket/tmp"]
+    options = engine.pipeline_options(engine.EngineSettings(num_workers=3), beam).get_all_options()
+    assert options["runner"] == "DataflowRunner" and options["project"] == "p"
+    local = engine.pipeline_options(engine.EngineSettings(num_workers=3), []).get_all_options()
+    assert (local["runner"], local["direct_num_workers"], local["direct_running_mode"]) == \
+        ("DirectRunner", 3, "multi_processing")
+
+
+def test_one_or_two_workers_or_none_give_the_same_kitti_manifest(tmp_path):
+    from rmd_tf.demo.workspace import DataSize, write_stereo_rigs
+
+    write_stereo_rigs(tmp_path, DataSize(stereo_pairs=4, sequences=1, sequence_frames=3, test_scenes=1,
+                                         height=96, width=128), 0)
+    manifests = {}
+    for workers in (0, 1, 2):
+        output = tmp_path / f"out{workers}"
+        done = subprocess.run([sys.executable, "-m", "preprocess.kitti",
+                               f"--kitti_root={tmp_path / 'datasets' / 'synthetic_stereo'}",
+                               f"--output_dir={output}", f"--num_workers={workers}"],
+                              capture_output=True, text=True, timeout=300, check=False)
+        assert done.returncode == 0, done.stderr[-3000:]
+        manifest = json.loads((output / "manifest.json").read_text())
+        manifest["pairs"] = sorted(manifest["pairs"], key=lambda record: (record["image1"], record["image2"]))
+        manifests[workers] = manifest
+    assert len(manifests[0]["pairs"]) == 8
+    assert manifests[0] == manifests[1] == manifests[2]
+
+
+def test_the_readmes_cluster_commands_parse_into_beam_options():
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    commands = [c.replace("\\\n", " ").split() for c in re.findall(r"^(rmd-\w+ [^\n]*\\\n[^\n]*--runner=[^\n]*)$",
+                                                                   readme, flags=re.M)]
+    assert {c[0] for c in commands} == {"rmd-sfm", "rmd-kitti"}
+    for command in commands:
+        kept, beam = engine.split_beam_args(command)
+        assert all(a.split("=")[0] in ("--input_dir", "--output_dir", "--kitti_root") for a in kept[1:]), kept
+        options = engine.pipeline_options(engine.EngineSettings(), beam).get_all_options()
+        assert options["runner"] in ("FlinkRunner", "DataflowRunner")
+        for argument in beam:
+            name, value = argument[2:].split("=", 1)
+            assert str(options[name]) == value, argument
