@@ -1,4 +1,4 @@
-"""Mannequin Challenge clips -> μ per frame from the released poses -> manifest of pairs.
+"""Mannequin Challenge clips -> COLMAP (as the paper) or the released poses -> μ per frame -> pairs.
 
     python -m preprocess.mannequin --clips_dir=workspace/datasets/mannequin/train \\
         --frames_dir=workspace/datasets/mannequin/frames --output_dir=workspace/manifests/mc
@@ -9,10 +9,14 @@ extracted by the user from their own copy of each video into
 <frames_dir>/<clip name>/, one image per txt line, named by the timestamp in
 microseconds (e.g. 33366667.png) or, with --frame_naming=order, in sorted order.
 
-Sparse points come from SIFT matches between frames `--triangulation_gap`
-apart, triangulated with the released poses (the poses are kept: they define
-the clip's scale); with --full_sfm COLMAP reconstructs each clip instead (its
-own poses and scale). <output_dir>/frames links to --frames_dir.
+--poses=colmap (the default, the paper's: "For data sets with unknown calibration (e.g.
+Mannequin data set), off-the-shelf SFM method COLMAP is used to solve for camera calibration
+and sparse correspondences between views") runs COLMAP on each clip: features, sequential
+matching, the global mapper; K, poses and sparse points (so μ) all come from that
+reconstruction, in the clip's own scale. --poses=released keeps the released intrinsics and
+poses instead and triangulates SIFT matches between frames `--triangulation_gap` apart
+(faster, no mapping; the released poses fix the scale). The old --full_sfm still works
+(true: colmap, false: released). <output_dir>/frames links to --frames_dir.
 """
 
 from __future__ import annotations
@@ -58,7 +62,10 @@ def define_flags() -> None:
     flags.DEFINE_enum("frame_naming", "timestamp", ["timestamp", "order"],
                       "Frame files are named by the txt timestamp (µs), or match the txt lines in sorted order.")
     flags.DEFINE_integer("triangulation_gap", 2, "Frames this many txt lines apart are matched and triangulated.", lower_bound=1)
-    flags.DEFINE_bool("full_sfm", False, "Run COLMAP on each clip instead of using the released poses.")
+    flags.DEFINE_enum("poses", "colmap", ["colmap", "released"],
+                      "colmap: COLMAP solves each clip's calibration, poses and points (the paper); released: "
+                      "the released intrinsics and poses, with points triangulated between frames.")
+    flags.DEFINE_bool("full_sfm", None, "Deprecated, the same as --poses: true is colmap, false is released.")
     flags.DEFINE_float("max_epipolar_px", 2.0, "Matches further from their epipolar line are dropped.")
     shared_flags.define_output_flags("mannequin")
     shared_flags.define_median_depth_flags()
@@ -118,10 +125,17 @@ def triangulate_clip(clip_frames_: list[Frame], frame_dir: Path) -> list[Frame]:
     ]
 
 
+def poses_setting() -> str:
+    """--poses, or what the deprecated --full_sfm asked for."""
+    if FLAGS.full_sfm is None:
+        return FLAGS.poses
+    return "colmap" if FLAGS.full_sfm else "released"
+
+
 def sfm_clip(clip_frames_: list[Frame], frame_dir: Path, scene_dir: Path) -> list:
-    """COLMAP on the clip's frames with the released intrinsics of the first frame."""
+    """COLMAP on the clip's frames: it estimates the camera (one per clip) as well as the poses."""
     reconstruction = colmap.reconstruct(
-        frame_dir, scene_dir / "colmap", [f.name for f in clip_frames_], K=clip_frames_[0].K, sequential=True
+        frame_dir, scene_dir / "colmap", [f.name for f in clip_frames_], K=None, sequential=True
     )
     if reconstruction is None:
         return []
@@ -131,7 +145,7 @@ def sfm_clip(clip_frames_: list[Frame], frame_dir: Path, scene_dir: Path) -> lis
 def process_clip(scene: str, scene_dir: Path, clip_path: Path) -> SceneResult:
     frame_dir = Path(FLAGS.frames_dir) / scene
     known = clip_frames(clip_path, frame_dir)
-    views = sfm_clip(known, frame_dir, scene_dir) if FLAGS.full_sfm else triangulate_clip(known, frame_dir)
+    views = sfm_clip(known, frame_dir, scene_dir) if poses_setting() == "colmap" else triangulate_clip(known, frame_dir)
     by_name = {view.name: view for view in views}
     result, _ = scene_result(
         scene, FLAGS.dataset, [f.name for f in known], by_name, f"{LINK_NAME}/{scene}",
@@ -152,6 +166,9 @@ def main(argv) -> int:
     link_root(output_dir, frames_dir, LINK_NAME)
     by_scene = {clip.stem: clip for clip in clips}
     logging.info("%d clip(s)", len(by_scene))
+    if FLAGS.full_sfm is not None:
+        logging.warning("--full_sfm is deprecated: it means --poses=%s", poses_setting())
+    logging.info("poses: %s", poses_setting())
     settings = shared_flags.engine_settings()
     job = engine.job_spec("preprocess.mannequin", "process_clip", output_dir, settings)
     results = engine.run_units(by_scene, job, FLAGS.dataset, settings)

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -120,16 +121,24 @@ def mannequin_text(sequence):
     return "\n".join(lines) + "\n"
 
 
-def test_mannequin_app_end_to_end(tmp_path):
-    sequence = synthetic.render_sequence("indoor", 5, num_frames=10, height=240, width=320)
+def write_clip(tmp_path, sequence) -> tuple[Path, Path]:
+    """The sequence as a released clip txt file and its extracted frames (named by timestamp)."""
     clips, frames = tmp_path / "clips", tmp_path / "frames" / "clip_a"
     clips.mkdir()
     (clips / "clip_a.txt").write_text(mannequin_text(sequence))
     for index, image in enumerate(sequence.images):
         write_rgb(frames / f"{index * 33366667}.png", image)
+    return clips, tmp_path / "frames"
+
+
+@pytest.mark.parametrize("poses", ["--poses=released", "--nofull_sfm"])  # the new flag and the old one
+def test_mannequin_app_end_to_end(tmp_path, poses):
+    sequence = synthetic.render_sequence("indoor", 5, num_frames=10, height=240, width=320)
+    clips, frames = write_clip(tmp_path, sequence)
     out = tmp_path / "mc"
     result = run_app(
-        "preprocess.mannequin", f"--clips_dir={clips}", f"--frames_dir={tmp_path / 'frames'}", f"--output_dir={out}"
+        "preprocess.mannequin", f"--clips_dir={clips}", f"--frames_dir={frames}", f"--output_dir={out}", poses,
+        "--num_workers=0",
     )
     assert result.returncode == 0, result.stderr[-2000:]
     manifest = read_manifest(out / "manifest.json")
@@ -144,3 +153,26 @@ def test_mannequin_app_end_to_end(tmp_path):
         np.testing.assert_allclose(record.K1, sequence.K, atol=1e-6)
         # Known poses fix the scale: μ is in metres, near the rendered depths' median.
         assert record.median_depth1 == pytest.approx(np.median(sequence.depths[i]), rel=0.25)
+
+
+def test_mannequin_runs_colmap_by_default_as_the_paper(tmp_path):
+    """COLMAP's own calibration, poses and scale: μ follows the true depth up to one factor per clip."""
+    sequence = synthetic.render_sequence("indoor", 5, num_frames=10, height=240, width=320)
+    clips, frames = write_clip(tmp_path, sequence)
+    out = tmp_path / "mc"
+    result = run_app("preprocess.mannequin", f"--clips_dir={clips}", f"--frames_dir={frames}", f"--output_dir={out}",
+                     "--num_workers=1")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "poses: colmap" in result.stderr
+    assert (out / "scenes" / "clip_a" / "colmap" / "model").is_dir()
+    manifest = read_manifest(out / "manifest.json")
+    assert validate_manifest(manifest) == []
+    assert len(manifest.pairs) >= 3
+    names = [f"{index * 33366667}.png" for index in range(len(sequence.images))]
+    ratios = []
+    for record in manifest.pairs:
+        i = names.index(record.image1.split("/")[-1])
+        ratios.append(record.median_depth1 / np.median(sequence.depths[i]))
+        # COLMAP estimated the focal length: near the rendered one, not copied from the txt file.
+        assert record.K1[0, 0] == pytest.approx(sequence.K[0, 0], rel=0.1)
+    assert max(ratios) / min(ratios) < 1.1  # one scale for the whole clip
