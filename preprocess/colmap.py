@@ -68,6 +68,11 @@ def _pose4(rigid: pycolmap.Rigid3d) -> np.ndarray:
     return T
 
 
+# Threads of COLMAP's extraction, matching and mapping (-1: all cores); `preprocess.engine` sets it
+# per unit process so that parallel workers share the cores.
+num_threads = -1
+
+
 def reconstruct(
     image_dir: str | os.PathLike,
     work_dir: str | os.PathLike,
@@ -108,6 +113,9 @@ def reconstruct(
         reader.camera_params = intrinsics_to_colmap_params(K)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.use_gpu = False
+    extraction.num_threads = num_threads
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
     pycolmap.extract_features(
         database,
         image_dir,
@@ -118,9 +126,9 @@ def reconstruct(
         device=pycolmap.Device.cpu,
     )
     if sequential:
-        pycolmap.match_sequential(database, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(database, matching_options=matching, device=pycolmap.Device.cpu)
     else:
-        pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
     sparse = work_dir / "sparse"
     sparse.mkdir(exist_ok=True)
     if mapper == "global":
@@ -142,6 +150,7 @@ def reconstruct(
 def _incremental_options(K, seed: int) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = seed
+    options.num_threads = num_threads
     if K is not None:  # known intrinsics stay fixed
         options.ba_refine_focal_length = False
         options.ba_refine_principal_point = False
@@ -152,6 +161,7 @@ def _incremental_options(K, seed: int) -> pycolmap.IncrementalPipelineOptions:
 def _global_options(K, seed: int) -> pycolmap.GlobalPipelineOptions:
     options = pycolmap.GlobalPipelineOptions()
     options.random_seed = seed
+    options.num_threads = num_threads
     options.mapper.random_seed = seed
     adjustment = options.mapper.bundle_adjustment
     adjustment.ceres.use_gpu = False

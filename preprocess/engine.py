@@ -65,6 +65,14 @@ class EngineSettings:
     unit_timeout_s: float = setting(
         0.0, "A unit (scene, clip, drive) still running after this many seconds is stopped and recorded as "
         "failed (0: no limit).", lower_bound=0.0)
+    threads_per_unit: int = setting(
+        0, "Threads one unit may use (OpenCV's SIFT and matching, COLMAP's extraction, matching and mapping); "
+        "0: the machine's cores divided by --num_workers, so the workers do not oversubscribe the cores.",
+        lower_bound=0)
+
+    def unit_threads(self) -> int:
+        """--threads_per_unit, or the cores divided among the workers."""
+        return self.threads_per_unit or max(1, (os.cpu_count() or 1) // max(1, self.num_workers))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +86,7 @@ class JobSpec:
             (a name, not the function: a worker imports the module, whatever `__main__` is there).
         output_dir: the job's output folder (units write <output_dir>/scenes/<unit>/).
         timeout_s: --unit_timeout_s (0: none).
+        threads: the threads a unit may use (`EngineSettings.unit_threads`).
     """
 
     app_module: str
@@ -85,13 +94,15 @@ class JobSpec:
     process: str
     output_dir: str
     timeout_s: float = 0.0
+    threads: int = 0
 
 
 def job_spec(app_module: str, process: str, output_dir: str | Path, settings: EngineSettings) -> JobSpec:
     """The JobSpec of the running app, its flags (`rmd_tf.cli.defined_flags`) as parsed here."""
     flag_args = [line for name in cli.defined_flags if FLAGS[name].value is not None
                  for line in FLAGS[name].serialize().splitlines() if line]
-    return JobSpec(app_module, tuple(flag_args), process, str(output_dir), settings.unit_timeout_s)
+    return JobSpec(app_module, tuple(flag_args), process, str(output_dir), settings.unit_timeout_s,
+                   settings.unit_threads())
 
 
 def keep_beam_args(argv: list[str]) -> list[str]:
@@ -109,8 +120,20 @@ def _write_result(unit_dir: Path, result: SceneResult) -> None:
     write_text_atomic(unit_dir / RESULT_FILE, json.dumps(result.to_json(), indent=1))
 
 
+def limit_threads(threads: int) -> None:
+    """At most `threads` threads in OpenCV and COLMAP for the units of this process (0: no limit)."""
+    if threads > 0:
+        import cv2  # noqa: PLC0415
+
+        from preprocess import colmap  # noqa: PLC0415
+
+        cv2.setNumThreads(threads)
+        colmap.num_threads = threads
+
+
 def _child_main(job: JobSpec, name: str, payload: Any) -> None:
     """The unit's own process: the job's flags, the unit, its result.json."""
+    limit_threads(job.threads)
     module = importlib.import_module(job.app_module)
     if not FLAGS.is_parsed():
         module.define_flags()
@@ -149,6 +172,7 @@ def run_isolated(job: JobSpec, name: str, payload: Any) -> str:
 
 def _run_inline(job: JobSpec, name: str, payload: Any) -> str:
     """--num_workers=0: the unit in this process (no isolation, no timeout; for a debugger)."""
+    limit_threads(job.threads)
     unit_dir = _unit_dir(job, name)
     unit_dir.mkdir(parents=True, exist_ok=True)
     (unit_dir / ERROR_LOG).unlink(missing_ok=True)

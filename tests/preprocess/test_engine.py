@@ -22,6 +22,7 @@ from preprocess.runner import ERROR_LOG, REPORT_FILE, RESULT_FILE
 
 FAKE_APP = '''
 import os, time
+import cv2
 from absl import flags
 from preprocess.runner import SceneResult
 
@@ -31,7 +32,7 @@ def define_flags():
     flags.DEFINE_string("marker", "", "Must reach every unit's process.")
 
 def process(name, unit_dir, payload):
-    (unit_dir / f"ran.{os.getpid()}").write_text(FLAGS.marker)
+    (unit_dir / f"ran.{os.getpid()}").write_text(str(cv2.getNumThreads()))
     if FLAGS.marker != "from-the-driver":
         raise RuntimeError(f"the flags did not reach the unit: {FLAGS.marker!r}")
     if payload == "raises":
@@ -63,7 +64,8 @@ def runs(output: Path, unit: str) -> int:
 
 def test_a_unit_that_raises_hangs_or_crashes_fails_alone_and_a_rerun_redoes_only_it(fake_app, tmp_path):
     output = tmp_path / "out"
-    job = engine.JobSpec("fake_app", ("--marker=from-the-driver",), "process", str(output), timeout_s=12.0)
+    job = engine.JobSpec("fake_app", ("--marker=from-the-driver",), "process", str(output), timeout_s=12.0,
+                         threads=1)
     settings = engine.EngineSettings(num_workers=2, unit_timeout_s=12.0)
     units = {"ok1": "ok", "raises": "raises", "hangs": "hangs", "crashes": "crashes", "ok2": "ok"}
     results = engine.run_units(units, job, "fake", settings)
@@ -76,8 +78,10 @@ def test_a_unit_that_raises_hangs_or_crashes_fails_alone_and_a_rerun_redoes_only
     assert by_name["crashes"].reason == "the unit's process ended with exit status 3 before writing its result"
     report = json.loads((output / REPORT_FILE).read_text())
     assert report["scenes_done"] == 2 and set(report["scenes_failed"]) == {"raises", "hangs", "crashes"}
-    # Two different processes ran the units (two workers, each unit in its own child).
-    assert len({p.name for u in units for p in (output / "scenes" / u).glob("ran.*")}) == len(units)
+    # Each unit ran in a process of its own, with the thread limit it was given.
+    ran = [p for u in units for p in (output / "scenes" / u).glob("ran.*")]
+    assert len({p.name for p in ran}) == len(units)
+    assert {p.read_text() for p in ran} == {"1"}
 
     fixed = {**units, "raises": "ok", "hangs": "ok", "crashes": "ok"}
     again = engine.run_units(fixed, job, "fake", settings)
@@ -114,6 +118,14 @@ def test_a_job_killed_mid_run_resumes_and_loses_at_most_the_units_in_flight(fake
     assert report["scenes_done"] == 6
     for unit in finished:
         assert runs(output, unit) == 1, unit  # finished before the kill: not run again
+
+
+def test_the_workers_share_the_cores():
+    cores = os.cpu_count() or 1
+    assert engine.EngineSettings(num_workers=1).unit_threads() == cores
+    assert engine.EngineSettings(num_workers=2 * cores).unit_threads() == 1
+    assert engine.EngineSettings(num_workers=0).unit_threads() == cores
+    assert engine.EngineSettings(num_workers=2, threads_per_unit=3).unit_threads() == 3
 
 
 def test_beam_options_are_told_apart_from_the_apps_flags():
