@@ -175,11 +175,14 @@ def preprocess(root: Path, video_info: dict) -> dict[str, Path]:
     stereo_out, video_out = manifests / "stereo", manifests / "video"
     datasets = root / "datasets"
     start = time.monotonic()
+    # The demo's jobs are a few small scenes: Beam's start-up and a process per unit would cost
+    # more than two workers save, so they run inline (--num_workers=0), all cores per scene.
     _run_job("preprocess.kitti", [f"--kitti_root={datasets / 'synthetic_stereo'}", f"--output_dir={stereo_out}",
-                                  "--dataset=synthetic_stereo"], manifests / "stereo.log")
+                                  "--dataset=synthetic_stereo", "--num_workers=0"], manifests / "stereo.log")
     fx, fy, cx, cy = video_info["intrinsics"]
     _run_job("preprocess.sfm", [f"--input_dir={datasets / 'synthetic_video'}", f"--output_dir={video_out}",
-                                f"--intrinsics={fx},{fy},{cx},{cy}", "--dataset=sfm", "--matcher=exhaustive"],
+                                f"--intrinsics={fx},{fy},{cx},{cy}", "--dataset=sfm", "--matcher=exhaustive",
+                                "--num_workers=0"],
              manifests / "video.log")
     logging.info("preprocessing took %.0f s", time.monotonic() - start)
     paths = {"stereo": stereo_out / "manifest.json", "video": video_out / "manifest.json"}
