@@ -39,13 +39,13 @@ from preprocess.runner import (
     REPORT_FILE,
     RESULT_FILE,
     SceneResult,
-    failure_reason,
     load_finished,
+    run_one,
     write_outputs,
+    write_result,
 )
 from rmd_tf import cli
 from rmd_tf.config_flags import setting
-from rmd_tf.fileio import write_text_atomic
 
 FLAGS = flags.FLAGS
 PROGRESS_EVERY_S = 10.0
@@ -117,7 +117,7 @@ def _unit_dir(job: JobSpec, name: str) -> Path:
 
 
 def _write_result(unit_dir: Path, result: SceneResult) -> None:
-    write_text_atomic(unit_dir / RESULT_FILE, json.dumps(result.to_json(), indent=1))
+    write_result(unit_dir / RESULT_FILE, result)
 
 
 def limit_threads(threads: int) -> None:
@@ -131,6 +131,11 @@ def limit_threads(threads: int) -> None:
         colmap.num_threads = threads
 
 
+def _bound(module, process: str, payload: Any):
+    """The app's unit function `process` as `runner.run_one` calls it: (unit name, unit folder)."""
+    return lambda name, unit_dir: getattr(module, process)(name, unit_dir, payload)
+
+
 def _child_main(job: JobSpec, name: str, payload: Any) -> None:
     """The unit's own process: the job's flags, the unit, its result.json."""
     limit_threads(job.threads)
@@ -139,11 +144,7 @@ def _child_main(job: JobSpec, name: str, payload: Any) -> None:
         module.define_flags()
         FLAGS(["unit", *job.flag_args])
     unit_dir = _unit_dir(job, name)
-    try:
-        result = getattr(module, job.process)(name, unit_dir, payload)
-    except Exception as error:  # noqa: BLE001  (recorded in result.json: one unit must not stop the others)
-        result = SceneResult(name, status="failed", reason=failure_reason(error, unit_dir))
-    _write_result(unit_dir, result)
+    _write_result(unit_dir, run_one(name, unit_dir, _bound(module, job.process, payload)))
 
 
 def run_isolated(job: JobSpec, name: str, payload: Any) -> str:
@@ -176,10 +177,7 @@ def _run_inline(job: JobSpec, name: str, payload: Any) -> str:
     unit_dir = _unit_dir(job, name)
     unit_dir.mkdir(parents=True, exist_ok=True)
     (unit_dir / ERROR_LOG).unlink(missing_ok=True)
-    try:
-        result = getattr(importlib.import_module(job.app_module), job.process)(name, unit_dir, payload)
-    except Exception as error:  # noqa: BLE001  (recorded in result.json)
-        result = SceneResult(name, status="failed", reason=failure_reason(error, unit_dir))
+    result = run_one(name, unit_dir, _bound(importlib.import_module(job.app_module), job.process, payload))
     _write_result(unit_dir, result)
     return result.status
 

@@ -115,6 +115,20 @@ def load_finished(path: Path) -> SceneResult | None:
     return result if result.status == "done" else None
 
 
+def run_one(scene: str, scene_dir: Path, process: Callable[[str, Path], SceneResult]) -> SceneResult:
+    """`process` on one scene; an exception becomes a failed result (one broken scene must not stop
+    the others), with its traceback in <scene>/error.log unless it is a known problem."""
+    try:
+        return process(scene, scene_dir)
+    except Exception as error:  # noqa: BLE001
+        return SceneResult(scene, status="failed", reason=failure_reason(error, scene_dir))
+
+
+def write_result(path: Path, result: SceneResult) -> None:
+    """Writes a scene's result.json atomically."""
+    write_text_atomic(path, json.dumps(result.to_json(), indent=1))
+
+
 def failure_reason(error: Exception, scene_dir: Path) -> str:
     """The one-line reason a scene failed (its result's and report.json's). A known problem
     (RmdError) names its cause; anything else also leaves its traceback in <scene>/error.log."""
@@ -156,11 +170,8 @@ def run_scenes(
         (scene_dir / ERROR_LOG).unlink(missing_ok=True)  # from an earlier failed attempt
         start = time.monotonic()
         logging.info("[%d/%d] %s: processing", number, len(scenes), scene)
-        try:
-            result = process(scene, scene_dir)
-        except Exception as error:  # one broken scene must not stop the others
-            result = SceneResult(scene, status="failed", reason=failure_reason(error, scene_dir))
-        write_text_atomic(result_path, json.dumps(result.to_json(), indent=1))
+        result = run_one(scene, scene_dir, process)
+        write_result(result_path, result)
         (logging.warning if result.status == "failed" else logging.info)(
             "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs)%s%s",
             number,

@@ -5,11 +5,10 @@
 
 from __future__ import annotations
 
-import signal
-import subprocess
 import sys
 
 import pytest
+from process_helpers import stop_once_ready
 
 from rmd_tf.demo.workspace import DONE_FILE
 
@@ -17,13 +16,9 @@ from rmd_tf.demo.workspace import DONE_FILE
 @pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
 def test_a_stop_while_rendering_is_one_line_exit_1_and_leaves_the_stage_unfinished(tmp_path, signal_name):
     workspace = tmp_path / "demo"
-    child = subprocess.Popen([sys.executable, "-m", "rmd_tf.demo.main", f"--workspace={workspace}",
-                              "--stereo_pairs=400"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in child.stdout:
-        if line.startswith("[rmd-demo] workspace"):
-            break
-    child.send_signal(getattr(signal, signal_name))
-    stdout, stderr = child.communicate(timeout=120)
+    child = stop_once_ready([sys.executable, "-m", "rmd_tf.demo.main", f"--workspace={workspace}",
+                             "--stereo_pairs=400"], "[rmd-demo] workspace", signal_name, timeout=120)
+    stderr = child.stderr
     assert child.returncode == 1, stderr
     assert "Traceback" not in stderr
     assert stderr.strip().splitlines()[-1] == (f"[rmd-demo] stopped by {signal_name}; finished stages are kept: "

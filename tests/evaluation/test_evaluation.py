@@ -7,14 +7,16 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from process_helpers import stop_once_ready
 
 from rmd_tf.errors import FormatError
 from rmd_tf.evaluation.benchmarks import benchmark_class
 from rmd_tf.evaluation.benchmarks.base import Benchmark, Protocol, Sample
-from rmd_tf.evaluation.benchmarks.folder import Folder, read_pfm, write_pfm
+from rmd_tf.evaluation.benchmarks.folder import Folder, read_depth_file, read_pfm, write_pfm
 from rmd_tf.evaluation.benchmarks.middlebury import Middlebury
 from rmd_tf.evaluation.evaluate import evaluate_benchmark, per_image_csv
 from rmd_tf.evaluation.tables import all_metrics_table, coverage, paper_style_table
+from rmd_tf.image_io import depth_png_bytes
 
 H, W = 12, 16
 
@@ -262,19 +264,12 @@ evaluation.run()
 
 @pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
 def test_a_stopped_evaluation_keeps_the_finished_benchmarks_and_exits_1(own_data, tmp_path, signal_name):
-    import signal
-
     folder, _ = own_data
     out = tmp_path / "eval"
-    child = subprocess.Popen(
+    child = stop_once_ready(
         [sys.executable, "-c", STOPPED_EVALUATION, "--model=unused", "--benchmark=folder,middlebury",
-         f"--data_dir={folder}", f"--output_dir={out}", "--training_set=none"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in child.stdout:
-        if line.startswith("WAITING"):
-            break
-    child.send_signal(getattr(signal, signal_name))
-    stdout, stderr = child.communicate(timeout=60)
+         f"--data_dir={folder}", f"--output_dir={out}", "--training_set=none"], "WAITING", signal_name, timeout=60)
+    stderr = child.stderr
     assert child.returncode == 1, stderr
     assert "Traceback" not in stderr
     stop_lines = [line for line in stderr.splitlines() if line.startswith("stopped by")]
@@ -288,16 +283,9 @@ def test_a_stopped_evaluation_keeps_the_finished_benchmarks_and_exits_1(own_data
 
 
 def test_depth_png_bytes_round_to_millimetres_keep_unknown_and_count_the_clipped(tmp_path):
-    from rmd_tf.image_io import depth_png_bytes
-
     depth = np.array([[0.0, 1.2344], [65.535, 70.0]], np.float32)
     content, clipped = depth_png_bytes(depth)
     assert clipped == 1
     (tmp_path / "d.png").write_bytes(content)
-    np.testing.assert_allclose(read_depth_file_png(tmp_path / "d.png"), [[0.0, 1.234], [65.535, 65.535]], atol=1e-6)
+    np.testing.assert_allclose(read_depth_file(tmp_path / "d.png", 1000.0), [[0.0, 1.234], [65.535, 65.535]], atol=1e-6)
 
-
-def read_depth_file_png(path):
-    from rmd_tf.evaluation.benchmarks.folder import read_depth_file
-
-    return read_depth_file(path, 1000.0)
