@@ -22,9 +22,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
-import json
 import multiprocessing
 import os
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -33,6 +34,7 @@ from typing import Any
 
 from absl import flags, logging
 
+from preprocess import storage
 from preprocess.runner import (
     ERROR_LOG,
     MANIFEST_FILE,
@@ -40,6 +42,7 @@ from preprocess.runner import (
     RESULT_FILE,
     SceneResult,
     load_finished,
+    read_result,
     run_one,
     write_outputs,
     write_result,
@@ -51,6 +54,9 @@ FLAGS = flags.FLAGS
 PROGRESS_EVERY_S = 10.0
 # Beam pipeline options given on the command line (`split_beam_args`), for `run_units`.
 BEAM_ARGS: list[str] = []
+# The modules of Beam's --beam_plugins option in BEAM_ARGS (file systems of one's own), imported
+# in the driver when the options are split and in every worker and unit process.
+PLUGINS: list[str] = []
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,8 +91,11 @@ class JobSpec:
         process: the name of the app module's function (unit name, unit folder, payload) -> SceneResult
             (a name, not the function: a worker imports the module, whatever `__main__` is there).
         output_dir: the job's output folder (units write <output_dir>/scenes/<unit>/).
+        output_dir: the job's output folder (units write <output_dir>/scenes/<unit>/), local or
+            remote (`preprocess.storage`).
         timeout_s: --unit_timeout_s (0: none).
         threads: the threads a unit may use (`EngineSettings.unit_threads`).
+        plugins: modules every process imports first (Beam's --beam_plugins).
     """
 
     app_module: str
@@ -95,29 +104,45 @@ class JobSpec:
     output_dir: str
     timeout_s: float = 0.0
     threads: int = 0
+    plugins: tuple[str, ...] = ()
 
 
 def job_spec(app_module: str, process: str, output_dir: str | Path, settings: EngineSettings) -> JobSpec:
     """The JobSpec of the running app, its flags (`rmd_tf.cli.defined_flags`) as parsed here."""
     flag_args = [line for name in cli.defined_flags if FLAGS[name].value is not None
                  for line in FLAGS[name].serialize().splitlines() if line]
-    return JobSpec(app_module, tuple(flag_args), process, str(output_dir), settings.unit_timeout_s,
-                   settings.unit_threads())
+    return JobSpec(app_module, tuple(flag_args), process, os.fspath(output_dir), settings.unit_timeout_s,
+                   settings.unit_threads(), tuple(PLUGINS))
 
 
 def keep_beam_args(argv: list[str]) -> list[str]:
-    """`rmd_tf.cli.run_app`'s passthrough: Beam's options go to `BEAM_ARGS`, the rest back to absl."""
+    """`rmd_tf.cli.run_app`'s passthrough: Beam's options go to `BEAM_ARGS`, the rest back to absl.
+
+    The modules of --beam_plugins are imported here, so that the app can read remote inputs.
+    """
     kept, BEAM_ARGS[:] = split_beam_args(argv)
+    PLUGINS[:] = beam_plugins(BEAM_ARGS)
+    storage.import_plugins(PLUGINS)
     return kept
 
 
+def _is_plugin_option(argument: str) -> bool:
+    return argument.split("=", 1)[0] in ("--beam_plugins", "--beam_plugin")
+
+
+def beam_plugins(beam_args: Sequence[str]) -> list[str]:
+    """The modules named by --beam_plugins=a,b / --beam_plugin=a (repeatable)."""
+    values = [argument.split("=", 1)[1] for argument in beam_args if _is_plugin_option(argument) and "=" in argument]
+    return [module.strip() for value in values for module in value.split(",") if module.strip()]
+
+
 # --------------------------------------------------------------- one unit
-def _unit_dir(job: JobSpec, name: str) -> Path:
-    return Path(job.output_dir) / "scenes" / name
+def _unit_dir(job: JobSpec, name: str) -> str:
+    return storage.join(job.output_dir, "scenes", name)
 
 
-def _write_result(unit_dir: Path, result: SceneResult) -> None:
-    write_result(unit_dir / RESULT_FILE, result)
+def _result_path(job: JobSpec, name: str) -> str:
+    return storage.join(job.output_dir, "scenes", name, RESULT_FILE)
 
 
 def limit_threads(threads: int) -> None:
@@ -136,49 +161,74 @@ def _bound(module, process: str, payload: Any):
     return lambda name, unit_dir: getattr(module, process)(name, unit_dir, payload)
 
 
-def _child_main(job: JobSpec, name: str, payload: Any) -> None:
-    """The unit's own process: the job's flags, the unit, its result.json."""
+def _child_main(job: JobSpec, name: str, payload: Any, work_dir: Path) -> None:
+    """The unit's own process: the job's flags, the unit in `work_dir`, its result.json there."""
+    storage.import_plugins(job.plugins)
     limit_threads(job.threads)
     module = importlib.import_module(job.app_module)
     if not FLAGS.is_parsed():
         module.define_flags()
         FLAGS(["unit", *job.flag_args])
-    unit_dir = _unit_dir(job, name)
-    _write_result(unit_dir, run_one(name, unit_dir, _bound(module, job.process, payload)))
+    write_result(work_dir / RESULT_FILE, run_one(name, work_dir, _bound(module, job.process, payload)))
+
+
+class _WorkDir:
+    """The local folder a unit works in: its own folder for a local job; for a remote one a scratch
+    folder whose files are copied up afterwards, result.json last (`storage.upload_tree`)."""
+
+    def __init__(self, job: JobSpec, name: str):
+        self.remote = storage.is_remote(job.output_dir)
+        self.target = _unit_dir(job, name)
+        for stale in (RESULT_FILE, ERROR_LOG):  # from an earlier attempt that did not finish
+            storage.delete(storage.join(self.target, stale))
+        if self.remote:
+            self.path = Path(tempfile.mkdtemp(prefix=f"rmd_unit_{name[:40]}_"))
+        else:
+            self.path = storage.local(self.target)
+            self.path.mkdir(parents=True, exist_ok=True)
+
+    def finish(self) -> None:
+        if self.remote:
+            try:
+                storage.upload_tree(self.path, self.target, last=[RESULT_FILE])
+            finally:
+                shutil.rmtree(self.path, ignore_errors=True)
 
 
 def run_isolated(job: JobSpec, name: str, payload: Any) -> str:
     """Runs one unit in a child process; returns its status. Always leaves a result.json behind."""
-    unit_dir = _unit_dir(job, name)
-    unit_dir.mkdir(parents=True, exist_ok=True)
-    for stale in (RESULT_FILE, ERROR_LOG):  # from an earlier attempt that did not finish
-        (unit_dir / stale).unlink(missing_ok=True)
-    child = multiprocessing.get_context("spawn").Process(target=_child_main, args=(job, name, payload),
-                                                         name=f"unit {name}")
-    child.start()
-    child.join(job.timeout_s or None)
-    if child.is_alive():
-        child.kill()
-        child.join()
-        _write_result(unit_dir, SceneResult(name, status="failed",
-                                            reason=f"timed out after {job.timeout_s:g} s (--unit_timeout_s)"))
-    elif not (unit_dir / RESULT_FILE).is_file():
-        code = child.exitcode
-        how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
-        _write_result(unit_dir, SceneResult(name, status="failed",
-                                            reason=f"the unit's process ended with {how} before writing its result"))
-    result = load_finished(unit_dir / RESULT_FILE)
+    work = _WorkDir(job, name)
+    try:
+        child = multiprocessing.get_context("spawn").Process(
+            target=_child_main, args=(job, name, payload, work.path), name=f"unit {name}")
+        child.start()
+        child.join(job.timeout_s or None)
+        if child.is_alive():
+            child.kill()
+            child.join()
+            write_result(work.path / RESULT_FILE, SceneResult(
+                name, status="failed", reason=f"timed out after {job.timeout_s:g} s (--unit_timeout_s)"))
+        elif not (work.path / RESULT_FILE).is_file():
+            code = child.exitcode
+            how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+            write_result(work.path / RESULT_FILE, SceneResult(
+                name, status="failed", reason=f"the unit's process ended with {how} before writing its result"))
+        result = load_finished(work.path / RESULT_FILE)
+    finally:
+        work.finish()
     return "done" if result is not None else "failed"
 
 
 def _run_inline(job: JobSpec, name: str, payload: Any) -> str:
     """--num_workers=0: the unit in this process (no isolation, no timeout; for a debugger)."""
     limit_threads(job.threads)
-    unit_dir = _unit_dir(job, name)
-    unit_dir.mkdir(parents=True, exist_ok=True)
-    (unit_dir / ERROR_LOG).unlink(missing_ok=True)
-    result = run_one(name, unit_dir, _bound(importlib.import_module(job.app_module), job.process, payload))
-    _write_result(unit_dir, result)
+    work = _WorkDir(job, name)
+    try:
+        module = importlib.import_module(job.app_module)
+        result = run_one(name, work.path, _bound(module, job.process, payload))
+        write_result(work.path / RESULT_FILE, result)
+    finally:
+        work.finish()
     return result.status
 
 
@@ -186,14 +236,17 @@ def _run_inline(job: JobSpec, name: str, payload: Any) -> str:
 def split_beam_args(argv: list[str]) -> tuple[list[str], list[str]]:
     """(argv without the Beam pipeline options, those options): every --flag Beam's own parser knows.
 
-    The app's flags are left to absl, so an unknown flag is still refused by name.
+    The app's flags are left to absl, so an unknown flag is still refused by name, and a flag the
+    app defines stays the app's even where Beam has one of that name (--num_workers: Beam's sizes a
+    Dataflow job, which --max_num_workers does too).
     """
     parser = _beam_parser()
     known = {option for action in parser._actions for option in action.option_strings}  # noqa: SLF001
     kept, beam = [argv[0]], []
     for argument in argv[1:]:
         name = argument.split("=", 1)[0]
-        (beam if name in known and name.startswith("--") else kept).append(argument)
+        is_beams = name in known and name.startswith("--") and name[2:] not in FLAGS
+        (beam if is_beams else kept).append(argument)
     return kept, beam
 
 
@@ -234,7 +287,7 @@ def pipeline_options(settings: EngineSettings, beam_args: Sequence[str]):
 
     args = list(beam_args)
     if not any(a.startswith("--runner") for a in args):
-        args += ["--runner=DirectRunner", "--direct_running_mode=multi_processing",
+        args += ["--runner=DirectRunner", "--direct_running_mode=multi_threading",
                  f"--direct_num_workers={settings.num_workers}"]
     if not any(a.startswith("--default_sdk_harness_log_level") for a in args):
         args.append("--default_sdk_harness_log_level=ERROR")  # the workers' own chatter
@@ -251,6 +304,9 @@ def _run_on_beam(job: JobSpec, pending: list[tuple[str, Any]], settings: EngineS
     class ProcessUnit(beam.DoFn):
         def __init__(self, spec: JobSpec):
             self.spec = spec
+
+        def setup(self):
+            storage.import_plugins(self.spec.plugins)
 
         def process(self, element):
             name, payload = element
@@ -270,14 +326,16 @@ class _Progress(threading.Thread):
         super().__init__(daemon=True, name="progress")
         self.job, self.names, self.finished = job, names, threading.Event()
         self.start_time = time.monotonic()
+        self.seen: dict[str, bool] = {}  # unit -> done; a result once written is not read again
 
     def counts(self) -> tuple[int, int]:
-        done = failed = 0
         for name in self.names:
-            path = _unit_dir(self.job, name) / RESULT_FILE
-            if path.is_file():
-                done, failed = (done + 1, failed) if load_finished(path) is not None else (done, failed + 1)
-        return done, failed
+            if name not in self.seen:
+                path = _result_path(self.job, name)
+                if storage.exists(path):
+                    self.seen[name] = load_finished(path) is not None
+        done = sum(self.seen.values())
+        return done, len(self.seen) - done
 
     def run(self) -> None:
         while not self.finished.wait(PROGRESS_EVERY_S):
@@ -307,8 +365,8 @@ def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: Engin
     Returns:
         Every unit's result, in the order of `units`.
     """
-    output_dir = Path(job.output_dir)
-    earlier = {name: load_finished(_unit_dir(job, name) / RESULT_FILE) for name in units}
+    output_dir = job.output_dir
+    earlier = {name: load_finished(_result_path(job, name)) for name in units}
     pending = [(name, payload) for name, payload in units.items() if earlier[name] is None]
     for name in units:
         if earlier[name] is not None:
@@ -316,22 +374,22 @@ def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: Engin
     logging.info("%d unit(s): %d finished before, %d to run", len(units), len(units) - len(pending), len(pending))
     if pending:
         for name in (MANIFEST_FILE, REPORT_FILE):
-            (output_dir / name).unlink(missing_ok=True)
+            storage.delete(storage.join(output_dir, name))
         progress = _Progress(job, [name for name, _ in pending])
         progress.start()
         try:
-            if settings.num_workers == 0 and not beam_args:
+            beam_args = list(beam_args or BEAM_ARGS)
+            if settings.num_workers == 0 and all(_is_plugin_option(a) for a in beam_args):
                 for name, payload in pending:
                     logging.info("%s: %s", name, _run_inline(job, name, payload))
             else:
-                _run_on_beam(job, pending, settings, beam_args or BEAM_ARGS)
+                _run_on_beam(job, pending, settings, beam_args)
         finally:
             progress.finished.set()
             progress.log()
     results = []
     for name in units:
-        path = _unit_dir(job, name) / RESULT_FILE
-        result = earlier[name] or _read_any(path, name)
+        result = earlier[name] or _read_any(_result_path(job, name), name)
         if result.status != "done":
             logging.warning("%s: failed: %s", name, result.reason)
         results.append(result)
@@ -339,9 +397,9 @@ def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: Engin
     return results
 
 
-def _read_any(path: Path, name: str) -> SceneResult:
+def _read_any(path: str, name: str) -> SceneResult:
     """A unit's result, done or failed; a failed one when the file is missing or unreadable."""
     try:
-        return SceneResult.from_json(json.loads(path.read_text(encoding="utf-8")), str(path))
+        return read_result(path)
     except (OSError, ValueError, TypeError) as error:
         return SceneResult(name, status="failed", reason=f"no readable {RESULT_FILE}: {error}")

@@ -4,21 +4,25 @@ workspace at a working size."""
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import cv2
 import numpy as np
 
-from rmd_tf.devkits.frames import image_files, is_video, read_bgr, video_frames
+from preprocess import storage
+from rmd_tf.devkits.frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES, image_files, is_video, read_bgr, video_frames
 from rmd_tf.errors import FormatError
 
 
-def find_scenes(input_dir: Path) -> dict[str, Path]:
-    """Scene name -> folder of frames or video file.
+def find_scenes(input_dir: str | Path) -> dict[str, Path | str]:
+    """Scene name -> folder of frames or video file (a str for a remote `input_dir`).
 
     Each sub-folder holding images and each video file is a scene; a folder
     that holds images itself is one scene named after it.
     """
+    if storage.is_remote(input_dir):
+        return _find_remote_scenes(input_dir)
+    input_dir = Path(input_dir)
     if not input_dir.is_dir():
         raise FormatError(f"{input_dir}: input folder does not exist")
     if image_files(input_dir):
@@ -30,6 +34,23 @@ def find_scenes(input_dir: Path) -> dict[str, Path]:
         elif is_video(entry):
             scenes[entry.stem] = entry
     return scenes
+
+
+def _find_remote_scenes(input_dir: str) -> dict[str, str]:
+    """`find_scenes` for a bucket, from the names of the files under `input_dir`."""
+    storage.require_dir(input_dir, "input folder")
+    files = storage.list_files(input_dir)
+    top = [f for f in files if "/" not in f]
+    if any(PurePosixPath(f).suffix.lower() in IMAGE_SUFFIXES for f in top):
+        return {storage.name(input_dir): input_dir}
+    scenes = {}
+    for file in files:
+        path = PurePosixPath(file)
+        if len(path.parts) == 1 and path.suffix.lower() in VIDEO_SUFFIXES:
+            scenes[path.stem] = storage.join(input_dir, file)
+        elif len(path.parts) == 2 and path.suffix.lower() in IMAGE_SUFFIXES:
+            scenes.setdefault(path.parts[0], storage.join(input_dir, path.parts[0]))
+    return dict(sorted(scenes.items()))
 
 
 def working_scale(width: int, height: int, max_size: int) -> float:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from absl import flags, logging
 
-from preprocess import colmap, shared_flags
+from preprocess import colmap, shared_flags, storage
 from preprocess.pairs import scene_result
 from preprocess import engine
 from preprocess.runner import SceneResult, exit_status, link_root
@@ -142,8 +142,14 @@ def sfm_clip(clip_frames_: list[Frame], frame_dir: Path, scene_dir: Path) -> lis
     return list(colmap.sparse_views(reconstruction).values())
 
 
-def process_clip(scene: str, scene_dir: Path, clip_path: Path) -> SceneResult:
-    frame_dir = Path(FLAGS.frames_dir) / scene
+def process_clip(scene: str, scene_dir: Path, clip_path: Path | str) -> SceneResult:
+    """One clip's μ and pairs; a remote clip and its frames are copied here first."""
+    with storage.local_copy(clip_path) as local_clip, \
+            storage.local_copy(storage.join(FLAGS.frames_dir, scene)) as frame_dir:
+        return _process_local_clip(scene, scene_dir, local_clip, frame_dir)
+
+
+def _process_local_clip(scene: str, scene_dir: Path, clip_path: Path, frame_dir: Path) -> SceneResult:
     known = clip_frames(clip_path, frame_dir)
     views = sfm_clip(known, frame_dir, scene_dir) if poses_setting() == "colmap" else triangulate_clip(known, frame_dir)
     by_name = {view.name: view for view in views}
@@ -154,17 +160,23 @@ def process_clip(scene: str, scene_dir: Path, clip_path: Path) -> SceneResult:
     return result
 
 
+def clip_files(clips_dir: str) -> dict[str, Path | str]:
+    """Clip name -> its txt file directly in `clips_dir` (local or remote), sorted by name."""
+    if not storage.is_remote(clips_dir):
+        return {clip.stem: clip for clip in sorted(Path(clips_dir).glob("*.txt"))}
+    names = [f for f in storage.list_files(clips_dir) if "/" not in f and f.endswith(".txt")]
+    return {name[: -len(".txt")]: storage.join(clips_dir, name) for name in names}
+
+
 def main(argv) -> int:
     del argv
-    clips = sorted(Path(FLAGS.clips_dir).glob("*.txt"))
-    if not clips:
+    by_scene = clip_files(FLAGS.clips_dir)
+    if not by_scene:
         raise FormatError(f"{FLAGS.clips_dir}: no clip txt files")
-    output_dir = Path(FLAGS.output_dir)
-    frames_dir = Path(FLAGS.frames_dir)
-    if not frames_dir.is_dir():
+    output_dir, frames_dir = FLAGS.output_dir, FLAGS.frames_dir
+    if not storage.is_dir(frames_dir):
         raise FormatError(f"{frames_dir}: frames folder does not exist")
     link_root(output_dir, frames_dir, LINK_NAME)
-    by_scene = {clip.stem: clip for clip in clips}
     logging.info("%d clip(s)", len(by_scene))
     if FLAGS.full_sfm is not None:
         logging.warning("--full_sfm is deprecated: it means --poses=%s", poses_setting())

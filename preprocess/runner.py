@@ -6,6 +6,9 @@ Layout under the job's output folder (see WORKSPACE.md):
     scenes/<scene>/...           whatever the job keeps of the scene (images, COLMAP model)
     manifest.json                the pairs of every finished scene (paths relative to it)
     report.json                  scenes and images processed, dropped and why, point counts
+    links.json                   for a remote job: the links the manifest's paths go through
+
+The output folder may be remote (gs://...; `preprocess.storage`).
 
 A rerun skips scenes whose result says "done" and redoes failed or unfinished
 ones. A run with scenes to do first removes the manifest and report of an
@@ -27,7 +30,8 @@ from pathlib import Path
 
 from absl import logging
 
-from rmd_tf.data.manifest import Manifest, PairRecord, write_manifest
+from preprocess import storage
+from rmd_tf.data.manifest import Manifest, PairRecord, manifest_text
 from rmd_tf.errors import FormatError, RmdError
 from rmd_tf.fileio import write_text_atomic
 
@@ -36,6 +40,8 @@ RESULT_FILE = "result.json"
 ERROR_LOG = "error.log"
 MANIFEST_FILE = "manifest.json"
 REPORT_FILE = "report.json"
+# The links a manifest's paths go through, when the output folder or the data are remote (`link_root`).
+LINKS_FILE = "links.json"
 
 
 @dataclasses.dataclass
@@ -103,10 +109,20 @@ def _record_from_json(item: object, where: str) -> PairRecord:
     return PairRecord.from_json(item, where)
 
 
-def load_finished(path: Path) -> SceneResult | None:
+def read_result(path: str | os.PathLike) -> SceneResult:
+    """A scene's result.json, local or remote (`preprocess.storage`), done or failed.
+
+    Raises:
+        FileNotFoundError: when there is none.
+        OSError, ValueError, TypeError: when it does not read as a result.
+    """
+    return SceneResult.from_json(json.loads(storage.read_text(path)), os.fspath(path))
+
+
+def load_finished(path: str | os.PathLike) -> SceneResult | None:
     """The scene's earlier result when it is done; None (the scene is redone) otherwise."""
     try:
-        result = SceneResult.from_json(json.loads(path.read_text(encoding="utf-8")), str(path))
+        result = read_result(path)
     except FileNotFoundError:
         return None
     except (OSError, ValueError, TypeError) as error:
@@ -195,11 +211,13 @@ def exit_status(results: list[SceneResult]) -> int:
     return 0 if all(result.status == "done" for result in results) else 1
 
 
-def write_outputs(output_dir: Path, results: list[SceneResult], dataset: str) -> None:
-    """Writes manifest.json (finished scenes' pairs) and report.json, each atomically."""
+def write_outputs(output_dir: str | os.PathLike, results: list[SceneResult], dataset: str) -> None:
+    """Writes manifest.json (finished scenes' pairs) and report.json, each atomically (a remote
+    object appears whole or not at all)."""
     pairs = [record for result in results if result.status == "done" for record in result.pairs]
+    manifest_path = storage.join(output_dir, MANIFEST_FILE)
     if pairs:
-        write_manifest(output_dir / MANIFEST_FILE, Manifest(dataset, pairs))
+        storage.write_text(manifest_path, manifest_text(Manifest(dataset, pairs)))
     report = {
         "dataset": dataset,
         "scenes": len(results),
@@ -214,7 +232,7 @@ def write_outputs(output_dir: Path, results: list[SceneResult], dataset: str) ->
             for r in results
         ],
     }
-    write_text_atomic(output_dir / REPORT_FILE, json.dumps(report, indent=1))
+    storage.write_text(storage.join(output_dir, REPORT_FILE), json.dumps(report, indent=1))
     logging.info(
         "%d/%d scenes done, %d/%d images used, %d pairs -> %s",
         report["scenes_done"],
@@ -222,17 +240,32 @@ def write_outputs(output_dir: Path, results: list[SceneResult], dataset: str) ->
         report["images_used"],
         report["images"],
         len(pairs),
-        output_dir / MANIFEST_FILE if pairs else "no manifest (no pairs)",
+        manifest_path if pairs else "no manifest (no pairs)",
     )
 
 
-def link_root(output_dir: Path, target: Path, name: str) -> None:
+def link_root(output_dir: str | os.PathLike, target: str | os.PathLike, name: str) -> None:
     """Makes <output_dir>/<name> a symbolic link to `target` (replacing an older link).
 
     Manifests refer to images through such links, so that their paths stay
     relative to the manifest while large data sets stay where they are.
+
+    A bucket has no links: when `output_dir` or `target` is remote, the link is recorded in
+    <output_dir>/links.json instead ({name: target}); whoever copies the output folder to the
+    machine that trains makes the link there, to its own copy of `target`.
     """
-    output_dir = Path(output_dir)
+    if storage.is_remote(output_dir) or storage.is_remote(target):
+        path = storage.join(output_dir, LINKS_FILE)
+        try:
+            links = json.loads(storage.read_text(path))
+        except FileNotFoundError:
+            links = {}
+        links[name] = os.fspath(target)
+        storage.write_text(path, json.dumps(links, indent=1))
+        logging.info("%s: <output_dir>/%s stands for %s; make that link where the manifest is read "
+                     "(ln -s <local copy> %s)", path, name, os.fspath(target), name)
+        return
+    output_dir = storage.local(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     link = output_dir / name
     if link.is_symlink():

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from absl import app, flags, logging
 
-from preprocess import colmap, frames, shared_flags
+from preprocess import colmap, frames, shared_flags, storage
 from preprocess.pairs import PairCriteria, scene_result
 from preprocess import engine
 from preprocess.runner import SceneResult, exit_status
@@ -100,8 +100,13 @@ def write_views(path: Path, views: list[colmap.SparseView], medians: dict[str, f
     write_text_atomic(path, json.dumps(data, indent=1))
 
 
-def process_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
-    """COLMAP (or an imported model) on one scene's frames."""
+def process_scene(scene: str, scene_dir: Path, source: Path | str) -> SceneResult:
+    """COLMAP (or an imported model) on one scene's frames (a remote scene is copied here first)."""
+    with storage.local_copy(source) as local_source:
+        return _process_local_scene(scene, scene_dir, local_source)
+
+
+def _process_local_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
     images_dir = scene_dir / IMAGES_DIR
     # An imported model fixes the image names and size: its frames are copied unchanged.
     max_size = 0 if FLAGS.import_model else FLAGS.max_image_size
@@ -145,7 +150,7 @@ def process_scene(scene: str, scene_dir: Path, source: Path) -> SceneResult:
 def main(argv) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    input_dir = Path(FLAGS.input_dir)
+    input_dir = FLAGS.input_dir
     scenes = frames.find_scenes(input_dir)
     if not scenes:
         raise FormatError(f"{input_dir}: no scene (no image folder, no video)")

@@ -59,10 +59,12 @@ def pair_criteria() -> PairCriteria:
 
 
 def define_engine_flags() -> None:
-    """--num_workers and --unit_timeout_s (`preprocess.engine.EngineSettings`)."""
+    """--num_workers, --unit_timeout_s, --threads_per_unit (alias --colmap_threads): `preprocess.engine.EngineSettings`."""
     from preprocess.engine import EngineSettings  # noqa: PLC0415  (the engine imports the runner)
 
     config_flags.define_flags(EngineSettings, FLAGS, skip_defined=True)
+    if "colmap_threads" not in FLAGS:  # the name the cluster documentation of the job uses
+        flags.DEFINE_alias("colmap_threads", "threads_per_unit")
 
 
 def engine_settings():

@@ -247,10 +247,14 @@ def write_manifest(path: str | os.PathLike, manifest: Manifest) -> None:
         InputError: naming the record, when a matrix has the wrong shape or a number is
             not finite (the file would not be standard JSON).
     """
-    path = Path(path)
+    write_text_atomic(Path(path), manifest_text(manifest))
+
+
+def manifest_text(manifest: Manifest) -> str:
+    """The manifest file's text, one record per line (`write_manifest`; raises as it does)."""
     header = json.dumps({"format": FORMAT, "version": VERSION, "dataset": manifest.dataset})
     lines = [_record_json(record, index) for index, record in enumerate(manifest.pairs)]
-    write_text_atomic(path, header[:-1] + ', "pairs": [\n' + ",\n".join(lines) + "\n]}\n")
+    return header[:-1] + ', "pairs": [\n' + ",\n".join(lines) + "\n]}\n"
 
 
 def _record_json(record: PairRecord, index: int) -> str:

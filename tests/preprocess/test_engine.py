@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from preprocess import engine
+from preprocess import engine, shared_flags
 from preprocess.runner import ERROR_LOG, REPORT_FILE, RESULT_FILE
 
 FAKE_APP = '''
@@ -137,9 +137,13 @@ def test_beam_options_are_told_apart_from_the_apps_flags():
                     "--temp_location=gs://bucket/tmp"]
     options = engine.pipeline_options(engine.EngineSettings(num_workers=3), beam).get_all_options()
     assert options["runner"] == "DataflowRunner" and options["project"] == "p"
+    shared_flags.define_engine_flags()  # the app's --num_workers; Beam's WorkerOptions has one too
+    kept, beam = engine.split_beam_args(["rmd-kitti", "--num_workers=0", "--beam_plugins=fake_bucket"])
+    assert (kept, beam) == (["rmd-kitti", "--num_workers=0"], ["--beam_plugins=fake_bucket"])
+    assert engine.beam_plugins(["--beam_plugins=a,b", "--beam_plugin=c", "--runner=X"]) == ["a", "b", "c"]
     local = engine.pipeline_options(engine.EngineSettings(num_workers=3), []).get_all_options()
     assert (local["runner"], local["direct_num_workers"], local["direct_running_mode"]) == \
-        ("DirectRunner", 3, "multi_processing")
+        ("DirectRunner", 3, "multi_threading")
 
 
 def test_one_or_two_workers_or_none_give_the_same_kitti_manifest(tmp_path):
