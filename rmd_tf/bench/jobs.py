@@ -2,7 +2,8 @@
 
 A job is one part at one configuration, written PART:PRECISION:XLA:HxW ('-' where a field
 does not apply), which is also how a --isolate parent hands it to its child process
-(`python -m rmd_tf.bench.main --job=...`).
+(`python -m rmd_tf.bench.main --job=...`). The preprocessing parts always run in this process:
+they time the tools' own processes.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ if TYPE_CHECKING:  # the type only: main imports this module
     from rmd_tf.bench.main import Settings
 
 PARTS = ("peaks", "train", "inference", "pipeline")
+# Parts run only when --parts names them: minutes of preprocessing (`rmd_tf.bench.preprocess_scaling`).
+OPT_IN_PARTS = ("preprocess_kitti", "preprocess_mc")
 PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 XLA = {"off": False, "on": True}
 SIZE_PATTERN = re.compile(r"^(\d+)x(\d+)$")
@@ -80,7 +83,7 @@ class Job:
     def parse(cls, spec: str) -> Job:
         """The job of a `spec()` string; raises InputError on anything else."""
         fields = spec.split(":")
-        known = len(fields) == 4 and fields[0] in PARTS and fields[2] in ("-", *XLA)
+        known = len(fields) == 4 and fields[0] in PARTS + OPT_IN_PARTS and fields[2] in ("-", *XLA)
         if not known or fields[1] not in ("-", *PRECISIONS, *PEAK_DTYPES, "float16"):
             raise InputError(f"--job takes PART:PRECISION:XLA:HxW, got {spec!r}")
         part, precision, xla, size = (None if f == "-" else f for f in fields)
@@ -113,6 +116,7 @@ def plan_jobs(settings: Settings, has_gpu: bool) -> tuple[list[Job], list[dict]]
                 jobs.append(Job("inference", precision, size=size))
             if "train" in settings.parts:
                 jobs.extend(Job("train", precision, xla, size) for xla in settings.xla)
+    jobs.extend(Job(part) for part in OPT_IN_PARTS if part in settings.parts)
     return jobs, skipped
 
 
@@ -162,6 +166,22 @@ def run_job(job: Job, settings: Settings) -> list[dict]:
     return [{**job.fields(), **record, **memory, "status": "ok"} for record in records]
 
 
+def run_planned(job: Job, settings: Settings) -> list[dict]:
+    """Runs `job` where --isolate says: in a child process or here; a preprocessing part here."""
+    if job.part in OPT_IN_PARTS:
+        from rmd_tf.bench.preprocess_scaling import measure_scaling  # noqa: PLC0415  (it imports this module)
+
+        return [{**job.fields(), **row, "status": "ok"} for row in measure_scaling(job.part, settings.preprocess)]
+    return run_isolated(job, settings) if settings.isolate else run_job(job, settings)
+
+
+def child_environment() -> dict[str, str]:
+    """The environment of a child process that imports this very rmd_tf, wherever this one found it."""
+    package_root = str(Path(__file__).resolve().parents[2])
+    search_path = os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))
+    return {"TF_CPP_MIN_LOG_LEVEL": "2", **os.environ, "PYTHONPATH": search_path}
+
+
 def run_isolated(job: Job, settings: Settings) -> list[dict]:
     """Runs `job` in a fresh `python -m rmd_tf.bench.main --job=...` and reads its records."""
     with tempfile.TemporaryDirectory() as folder:
@@ -170,11 +190,7 @@ def run_isolated(job: Job, settings: Settings) -> list[dict]:
         for name in FORWARDED_FLAGS:
             value = getattr(settings, name)
             command.append(f"--{name}={','.join(map(str, value)) if isinstance(value, tuple) else value}")
-        # The child imports this very rmd_tf, wherever the parent found it.
-        package_root = str(Path(__file__).resolve().parents[2])
-        search_path = os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))
-        environment = {"TF_CPP_MIN_LOG_LEVEL": "2", **os.environ, "PYTHONPATH": search_path}
-        finished = subprocess.run(command, check=False, capture_output=True, text=True, env=environment)
+        finished = subprocess.run(command, check=False, capture_output=True, text=True, env=child_environment())
         if finished.returncode != 0 or not output.is_file():
             lines = [line for line in finished.stderr.splitlines() if line.strip()]
             reason = f"signal {-finished.returncode} (out of memory?)" if finished.returncode < 0 else \

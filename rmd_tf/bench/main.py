@@ -1,7 +1,9 @@
-"""`rmd-bench`: device peaks, training step, SavedModel inference and tf.data throughput in one run.
+"""`rmd-bench`: device peaks, training step, SavedModel inference and tf.data throughput in one run,
+and on request the preprocessing's scaling over workers.
 
-    rmd-bench                                    # everything, 256x512 and 128x256
+    rmd-bench                                    # the four default parts, 256x512 and 128x256
     rmd-bench --parts=train --precisions=float32 --xla=off,on --sizes=256x512 --output=train.json
+    rmd-bench --parts=preprocess_kitti,preprocess_mc --preprocess_workers=1,2 --output=scaling.json
 
 Parts (--parts):
     peaks      GFLOP/s of a 3x3 conv and a matmul in float32 and bfloat16 (float16 on a GPU)
@@ -11,6 +13,12 @@ Parts (--parts):
     pipeline   pairs/s of the tf.data pipeline on synthetic PNGs, per size (augmented unless
                --nopipeline_augment; PNGs rendered at --pipeline_source_size, default each size),
                or on your own manifests (--pipeline_manifests)
+
+Only when --parts names them (minutes each; `rmd_tf.bench.preprocess_scaling`):
+    preprocess_kitti  rmd-kitti on a synthetic KITTI raw tree, per --preprocess_workers value
+    preprocess_mc     rmd-mannequin (COLMAP) on synthetic clips in the released txt format
+               wall s, units/s, images/s, the speed-up over 1 worker and the projected time of
+               the paper's data (23,488 KITTI pairs, 2,463 MC clips) here and on 100 workers
 
 Training and inference rates are also given as GFLOP/s, from FLOPs counted on the model
 (`rmd_tf.bench.flops`; a training step counts 3 x forward for 2 images per pair), and as a
@@ -22,8 +30,9 @@ resident memory (and the growth over the process after start-up) belongs to it a
 without it the peak of one process can only grow, and each row shows the running peak.
 A table is printed and everything, with the device description, is written as JSON.
 
-Modules: `jobs` plans and runs the measurements (`measure`), `report` derives GFLOP/s and
-fractions and prints the table; this one reads the flags into `Settings` and drives them.
+Modules: `jobs` plans and runs the measurements (`measure`, `preprocess_scaling`), `report`
+derives GFLOP/s and fractions and prints the table; this one reads the flags into `Settings`
+and drives them.
 """
 
 from __future__ import annotations
@@ -37,9 +46,11 @@ from pathlib import Path
 from absl import flags, logging
 
 from rmd_tf import config_flags
+from rmd_tf.bench import preprocess_scaling
 from rmd_tf.bench.jobs import (
     CPU_CHAIN,
     GPU_CHAIN,
+    OPT_IN_PARTS,
     PARTS,
     PRECISIONS,
     XLA,
@@ -47,8 +58,8 @@ from rmd_tf.bench.jobs import (
     parse_hxw,
     parse_size,
     plan_jobs,
-    run_isolated,
     run_job,
+    run_planned,
 )
 from rmd_tf.cli import run_app
 from rmd_tf.config_flags import setting
@@ -64,10 +75,12 @@ class Settings:
 
     The flags give every list as strings; `settings_from_flags` checks them and returns
     `parts` and `precisions` without repeats, `xla` as booleans, `sizes` as (height, width)
-    pairs and `conv_shape` as integers.
+    pairs, `conv_shape` as integers and `preprocess` checked (`preprocess_scaling.checked`).
     """
 
-    parts: tuple[str, ...] = setting(PARTS, f"What to measure, any of {', '.join(PARTS)}.")
+    parts: tuple[str, ...] = setting(
+        PARTS, f"What to measure, any of {', '.join(PARTS + OPT_IN_PARTS)} (the last {len(OPT_IN_PARTS)} "
+        "only when named: minutes of preprocessing each).")
     precisions: tuple[str, ...] = setting(
         PRECISIONS, "Keras dtype policies for train and inference; mixed_float16 is skipped without a GPU.")
     xla: tuple[str | bool, ...] = setting(("off", "on"), "jit_compile of the training step: off, on or both.")
@@ -96,6 +109,7 @@ class Settings:
     output: str = setting("bench.json", "JSON file with every measurement and the device.")
     isolate: bool = setting(True, "Run each measurement in its own process: exact memory per "
                             "configuration, no Keras policy shared between them.")
+    preprocess: preprocess_scaling.ScalingSettings = setting(default_factory=preprocess_scaling.ScalingSettings)
 
 
 def define_flags(flag_values: flags.FlagValues = FLAGS) -> None:
@@ -142,7 +156,7 @@ def settings_from_flags(flag_values: flags.FlagValues = FLAGS) -> Settings:
         raise InputError(f"--output: folder {output.parent} does not exist")
     return dataclasses.replace(
         given,
-        parts=_choices("parts", given.parts, PARTS),
+        parts=_choices("parts", given.parts, PARTS + OPT_IN_PARTS),
         precisions=_choices("precisions", given.precisions, PRECISIONS),
         xla=tuple(XLA[v] for v in _choices("xla", given.xla, tuple(XLA))),
         sizes=sizes,
@@ -150,6 +164,7 @@ def settings_from_flags(flag_values: flags.FlagValues = FLAGS) -> Settings:
         pipeline_manifests=manifests,
         conv_shape=conv_shape,
         output=str(output),
+        preprocess=preprocess_scaling.checked(given.preprocess),
     )
 
 
@@ -173,7 +188,7 @@ def main(argv: Sequence[str], flag_values: flags.FlagValues = FLAGS) -> int:
         print(f"{label} ...", flush=True)
         start = time.perf_counter()
         try:
-            done = run_isolated(job, settings) if settings.isolate else run_job(job, settings)
+            done = run_planned(job, settings)
         except Exception as error:  # noqa: BLE001  (one failed configuration must not end a long run)
             logging.warning("%s failed", job.spec(), exc_info=not settings.isolate)
             done = [{**job.fields(), "status": "failed", "note": f"{type(error).__name__}: {error}"}]
@@ -186,11 +201,20 @@ def main(argv: Sequence[str], flag_values: flags.FlagValues = FLAGS) -> int:
         split = f" (encoder {counted['encoder'] / 1e9:.2f}, decoder {counted['decoder'] / 1e9:.2f})" \
             if "encoder" in counted else ""
         print(f"Relative DepthNet at {size}: {counted['forward'] / 1e9:.2f} GFLOP forward per image{split}")
-    print(markdown_table(records), flush=True)
+    device = measure.describe_device()
+    scaling = [r for r in records if r["part"] in OPT_IN_PARTS]
+    if len(scaling) < len(records):
+        print(markdown_table([r for r in records if r["part"] not in OPT_IN_PARTS]), flush=True)
+    projections = []
+    if scaling:
+        cpu = f"{device['cpu_cores_usable']} usable of {device['cpu_cores']} x {device['cpu_model']}"
+        projections = preprocess_scaling.projection_summary(scaling, cpu)
+        print("\n".join([preprocess_scaling.scaling_table(scaling), *projections]), flush=True)
     report = {
-        "device": measure.describe_device(),
+        "device": device,
         "settings": dataclasses.asdict(settings),
-        "conventions": CONVENTIONS,
+        "conventions": {**CONVENTIONS, "preprocess": preprocess_scaling.CONVENTIONS},
+        "preprocess_projections": projections,
         "model_flops": model_flops,
         "records": records,
     }

@@ -22,10 +22,13 @@ CONVENTIONS = {
 def progress_line(record: dict) -> str:
     """One finished measurement in words."""
     what = " ".join(str(record[key]) for key in ("op", "dtype") if key in record)
+    if "workers" in record:  # a preprocessing part
+        what = f"--num_workers={record['workers']}: {_number(record['wall_seconds_median'])} s,"
     if record["status"] != "ok":
         return f"{what} {record['status']}: {record['note']}".strip()
+    memory = f", peak RSS {_number(record['peak_rss_mib'])} MiB" if "peak_rss_mib" in record else ""
     return (f"{what} {_number(record['rate'])} {record['unit']} ({_number(record['rate_low'])}-"
-            f"{_number(record['rate_high'])}), peak RSS {_number(record['peak_rss_mib'])} MiB").strip()
+            f"{_number(record['rate_high'])}){memory}").strip()
 
 
 def add_derived_figures(records: list[dict], pairs: int) -> None:

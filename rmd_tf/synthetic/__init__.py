@@ -19,7 +19,8 @@ Modules, each importing only those above it:
     textures  photographs and their quadrants, one distinct texture per surface
     scenes    Scene, Surface, CameraPath; rooms and streets drawn from a seed (`make_scene`)
     render    one view (`render`), `render_stereo_pair`, `render_sequence`
-    writers   views on disk: PNGs, depth .npy, cameras.json (`write_stereo_pair`, `write_sequence`)
+    writers   views on disk: PNGs, depth .npy, cameras.json (`write_stereo_pair`, `write_sequence`),
+              a sequence as a Mannequin Challenge clip (`write_mannequin_clip`)
     dataset   stereo pairs plus their manifest (`write_stereo_dataset`, `ground_truth_depth`)
 """
 
@@ -28,12 +29,19 @@ from rmd_tf.synthetic.raycast import DEFAULT_FOV_DEG, Rectangle, default_intrins
 from rmd_tf.synthetic.render import DEFAULT_BASELINE, Sequence, StereoPair, render, render_sequence, render_stereo_pair
 from rmd_tf.synthetic.scenes import KINDS, CameraPath, Scene, Surface, make_scene
 from rmd_tf.synthetic.textures import PHOTOS
-from rmd_tf.synthetic.writers import write_sequence, write_stereo_pair
+from rmd_tf.synthetic.writers import (
+    MANNEQUIN_FRAME_INTERVAL_US,
+    mannequin_clip_text,
+    write_mannequin_clip,
+    write_png,
+    write_sequence,
+    write_stereo_pair,
+)
 
 __all__ = [
-    "DEFAULT_BASELINE", "DEFAULT_FOV_DEG", "KINDS", "MANIFEST_NAME", "PHOTOS",
+    "DEFAULT_BASELINE", "DEFAULT_FOV_DEG", "KINDS", "MANIFEST_NAME", "MANNEQUIN_FRAME_INTERVAL_US", "PHOTOS",
     "CameraPath", "Rectangle", "Scene", "Sequence", "StereoPair", "Surface",
-    "default_intrinsics", "ground_truth_depth", "look_pose", "make_scene", "render",
-    "render_sequence", "render_stereo_pair", "write_sequence", "write_stereo_dataset",
-    "write_stereo_pair",
+    "default_intrinsics", "ground_truth_depth", "look_pose", "make_scene", "mannequin_clip_text", "render",
+    "render_sequence", "render_stereo_pair", "write_mannequin_clip", "write_png", "write_sequence",
+    "write_stereo_dataset", "write_stereo_pair",
 ]

@@ -1,4 +1,5 @@
-"""Rendered views on disk: PNG images, float32 depth and cameras.json, ready for COLMAP."""
+"""Rendered views on disk: PNG images, float32 depth and cameras.json, ready for COLMAP; a
+sequence also as a Mannequin Challenge clip (the released txt format plus extracted frames)."""
 
 from __future__ import annotations
 
@@ -60,6 +61,58 @@ def write_sequence(directory: str | Path, sequence: Sequence) -> Path:
     )
 
 
+#: microseconds between frames of a written Mannequin Challenge clip (30000/1001 frames per second)
+MANNEQUIN_FRAME_INTERVAL_US = 33_366_667
+
+
+def write_png(path: str | Path, image: np.ndarray) -> Path:
+    """Writes a float RGB image [H, W, 3] in [0, 1] as an 8-bit PNG (folders created); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pixels = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+    if not cv2.imwrite(str(path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+    return path
+
+
+def mannequin_clip_text(sequence: Sequence, url: str = "https://www.youtube.com/watch?v=synthetic") -> str:
+    """The sequence's cameras in the released Mannequin Challenge txt format (`rmd_tf.devkits.mannequin`).
+
+    Frame i has timestamp i * MANNEQUIN_FRAME_INTERVAL_US, its intrinsics normalised by the
+    image size (the principal point as continuous coordinates, (c + 0.5) / size), zero
+    distortion and its world -> camera pose [3, 4].
+    """
+    height, width = sequence.images.shape[1:3]
+    K = sequence.K
+    intrinsics = [K[0, 0] / width, K[1, 1] / height, (K[0, 2] + 0.5) / width, (K[1, 2] + 0.5) / height]
+    lines = [url]
+    for index, pose in enumerate(sequence.cam_from_world):
+        values = [*intrinsics, 0.0, 0.0, *np.asarray(pose)[:3].ravel()]
+        lines.append(" ".join([str(index * MANNEQUIN_FRAME_INTERVAL_US), *(repr(float(v)) for v in values)]))
+    return "\n".join(lines) + "\n"
+
+
+def write_mannequin_clip(clips_dir: str | Path, frames_dir: str | Path, name: str, sequence: Sequence) -> Path:
+    """Writes a sequence as clip `name` the way `rmd-mannequin` reads one.
+
+    Args:
+        clips_dir: gets <name>.txt (`mannequin_clip_text`); created if missing.
+        frames_dir: gets <name>/<timestamp>.png, one extracted frame per txt line.
+        name: the clip's name.
+        sequence: from `render_sequence`.
+
+    Returns:
+        The clip's txt file.
+    """
+    clips_dir, frames_dir = Path(clips_dir), Path(frames_dir)
+    clips_dir.mkdir(parents=True, exist_ok=True)
+    for index, image in enumerate(sequence.images):
+        write_png(frames_dir / name / f"{index * MANNEQUIN_FRAME_INTERVAL_US}.png", image)
+    path = clips_dir / f"{name}.txt"
+    path.write_text(mannequin_clip_text(sequence))
+    return path
+
+
 def _write_views(
     directory: Path, names, images, depths, K: np.ndarray, cam_from_world, metadata: dict
 ) -> Path:
@@ -77,9 +130,7 @@ def _write_views(
     frames = []
     for name, image, depth, pose in zip(names, images, depths, cam_from_world):
         image_path, depth_path = f"images/{name}.png", f"depths/{name}.npy"
-        pixels = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
-        if not cv2.imwrite(str(directory / image_path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
-            raise OSError(f"could not write {directory / image_path}")
+        write_png(directory / image_path, image)
         np.save(directory / depth_path, np.asarray(depth, np.float32))
         frames.append(
             {"image": image_path, "depth": depth_path, "cam_from_world": np.asarray(pose).tolist()}

@@ -168,12 +168,12 @@ def test_one_or_two_workers_or_none_give_the_same_kitti_manifest(tmp_path):
 
 def test_the_readmes_cluster_commands_parse_into_beam_options():
     readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
-    commands = [c.replace("\\\n", " ").split() for c in re.findall(r"^(rmd-\w+ [^\n]*\\\n[^\n]*--runner=[^\n]*)$",
+    commands = [c.replace("\\\n", " ").split() for c in re.findall(r"^(rmd-\w+ (?:[^\n]*\\\n)+[^\n]*--runner=[^\n]*)$",
                                                                    readme, flags=re.M)]
     assert {c[0] for c in commands} == {"rmd-sfm", "rmd-kitti"}
     for command in commands:
         kept, beam = engine.split_beam_args(command)
-        assert all(a.split("=")[0] in ("--input_dir", "--output_dir", "--kitti_root") for a in kept[1:]), kept
+        assert all(a.split("=")[0] in ("--input_dir", "--output_dir", "--kitti_root", "--split_file") for a in kept[1:]), kept
         options = engine.pipeline_options(engine.EngineSettings(), beam).get_all_options()
         assert options["runner"] in ("FlinkRunner", "DataflowRunner")
         for argument in beam:

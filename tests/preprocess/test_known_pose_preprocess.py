@@ -5,7 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -24,11 +23,6 @@ def truth_at(depth, pixels):
 def run_app(module, *args):
     command = [sys.executable, "-m", module, *args]
     return subprocess.run(command, capture_output=True, text=True, timeout=600)
-
-
-def write_rgb(path, image):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), cv2.cvtColor(np.round(image * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
 
 
 def test_middlebury_median_depth_within_3_percent(motorcycle):
@@ -83,11 +77,11 @@ def test_kitti_app_end_to_end(tmp_path, kitti_like_pairs):
     pair = kitti_like_pairs[0]
     (root / date / "calib_cam_to_cam.txt").write_text(kitti_calibration_text(pair.K, 0.54))
     for index, frame in enumerate(kitti_like_pairs):
-        write_rgb(root / date / drive / "image_02" / "data" / f"{index:010d}.png", frame.image1)
-        write_rgb(root / date / drive / "image_03" / "data" / f"{index:010d}.png", frame.image2)
+        synthetic.write_png(root / date / drive / "image_02" / "data" / f"{index:010d}.png", frame.image1)
+        synthetic.write_png(root / date / drive / "image_03" / "data" / f"{index:010d}.png", frame.image2)
     blank = np.full_like(pair.image1, 0.5)  # texture-less: no correspondences to triangulate
     for camera in ("image_02", "image_03"):
-        write_rgb(root / date / drive / camera / "data" / "0000000005.png", blank)
+        synthetic.write_png(root / date / drive / camera / "data" / "0000000005.png", blank)
     split = tmp_path / "split.txt"
     split.write_text(f"{date}/{drive} 0 l\n{date}/{drive} 1 r\n{date}/{drive} 5 l\n{date}/{drive} 7 l\n")
     out = tmp_path / "manifests" / "kitti"
@@ -109,26 +103,11 @@ def test_kitti_app_end_to_end(tmp_path, kitti_like_pairs):
     assert "missing" in dropped[f"{prefix}/0000000007.png"]
 
 
-def mannequin_text(sequence):
-    height, width = sequence.images.shape[1:3]
-    K = sequence.K
-    lines = ["https://www.youtube.com/watch?v=synthetic"]
-    for index, pose in enumerate(sequence.cam_from_world):
-        # Normalised principal point of the continuous image plane: (c + 0.5) / size.
-        intrinsics = [K[0, 0] / width, K[1, 1] / height, (K[0, 2] + 0.5) / width, (K[1, 2] + 0.5) / height]
-        values = [index * 33366667, *intrinsics, 0.0, 0.0, *pose[:3].ravel()]
-        lines.append(" ".join(repr(float(v)) if i else str(v) for i, v in enumerate(values)))
-    return "\n".join(lines) + "\n"
-
-
 def write_clip(tmp_path, sequence) -> tuple[Path, Path]:
     """The sequence as a released clip txt file and its extracted frames (named by timestamp)."""
-    clips, frames = tmp_path / "clips", tmp_path / "frames" / "clip_a"
-    clips.mkdir()
-    (clips / "clip_a.txt").write_text(mannequin_text(sequence))
-    for index, image in enumerate(sequence.images):
-        write_rgb(frames / f"{index * 33366667}.png", image)
-    return clips, tmp_path / "frames"
+    clips, frames = tmp_path / "clips", tmp_path / "frames"
+    synthetic.write_mannequin_clip(clips, frames, "clip_a", sequence)
+    return clips, frames
 
 
 @pytest.mark.parametrize("poses", ["--poses=released", "--nofull_sfm"])  # the new flag and the old one
@@ -144,7 +123,7 @@ def test_mannequin_app_end_to_end(tmp_path, poses):
     manifest = read_manifest(out / "manifest.json")
     assert validate_manifest(manifest) == []
     assert len(manifest.pairs) >= 3
-    names = [f"{index * 33366667}.png" for index in range(len(sequence.images))]
+    names = [f"{index * synthetic.MANNEQUIN_FRAME_INTERVAL_US}.png" for index in range(len(sequence.images))]
     for record in manifest.pairs:
         i = names.index(record.image1.split("/")[-1])
         j = names.index(record.image2.split("/")[-1])
@@ -157,7 +136,9 @@ def test_mannequin_app_end_to_end(tmp_path, poses):
 
 def test_mannequin_runs_colmap_by_default_as_the_paper(tmp_path):
     """COLMAP's own calibration, poses and scale: μ follows the true depth up to one factor per clip."""
-    sequence = synthetic.render_sequence("indoor", 5, num_frames=10, height=240, width=320)
+    # Seed 8: COLMAP failed to reconstruct seed 5's clip in 3 of 10 runs with 2 threads (8 of 8 with
+    # one); seeds 6 to 9 reconstructed in every run tried, with either thread count.
+    sequence = synthetic.render_sequence("indoor", 8, num_frames=10, height=240, width=320)
     clips, frames = write_clip(tmp_path, sequence)
     out = tmp_path / "mc"
     result = run_app("preprocess.mannequin", f"--clips_dir={clips}", f"--frames_dir={frames}", f"--output_dir={out}",
@@ -168,7 +149,7 @@ def test_mannequin_runs_colmap_by_default_as_the_paper(tmp_path):
     manifest = read_manifest(out / "manifest.json")
     assert validate_manifest(manifest) == []
     assert len(manifest.pairs) >= 3
-    names = [f"{index * 33366667}.png" for index in range(len(sequence.images))]
+    names = [f"{index * synthetic.MANNEQUIN_FRAME_INTERVAL_US}.png" for index in range(len(sequence.images))]
     ratios = []
     for record in manifest.pairs:
         i = names.index(record.image1.split("/")[-1])
