@@ -3,6 +3,9 @@
     <model_dir>/
         flags.json      the run's settings, flat flag names -> values (a rerun reports changes)
         checkpoints/    tf.train.CheckpointManager files (model, optimizer, data position)
+          bn_statistics.json  per checkpoint: the step and batches its batch-norm statistics were
+                          recomputed at, for its weights (a checkpoint missing here has the
+                          training's moving averages: runs from before, or a save cut short)
         train/          TensorBoard summaries
 
 Everything that reads or writes a run (the trainer, restore, export, predict, evaluate, the
@@ -22,6 +25,7 @@ from rmd_tf.fileio import write_text_atomic
 FLAGS_FILE = "flags.json"
 CHECKPOINTS = "checkpoints"
 SUMMARIES = "train"
+BN_STATISTICS_FILE = "bn_statistics.json"
 
 
 class RunDir:
@@ -48,6 +52,22 @@ class RunDir:
     def is_run(self) -> bool:
         """Whether the folder holds a run's saved settings."""
         return self.flags_file.is_file()
+
+    def bn_statistics(self) -> dict[str, dict]:
+        """Checkpoint name (ckpt-N) -> {"step", "batches"} of its recomputed batch-norm statistics."""
+        try:
+            data = json.loads((self.checkpoints / BN_STATISTICS_FILE).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return {}
+        return data if isinstance(data, dict) else {}
+
+    def record_bn_statistics(self, checkpoint: str, step: int, batches: int) -> None:
+        """Notes that `checkpoint` (its path prefix) holds statistics recomputed over `batches`
+        batches for its weights; entries of checkpoints no longer on disk are dropped."""
+        entries = {name: entry for name, entry in self.bn_statistics().items()
+                   if (self.checkpoints / f"{name}.index").is_file()}
+        entries[Path(checkpoint).name] = {"step": int(step), "batches": int(batches)}
+        write_text_atomic(self.checkpoints / BN_STATISTICS_FILE, json.dumps(entries, indent=1, sort_keys=True))
 
     def latest_checkpoint(self) -> str | None:
         """The newest checkpoint's prefix, or None when the run has none yet."""

@@ -11,6 +11,11 @@ recalibration inference mode gave [-0.5, 1.0] and no clipped pixel.
 `recalibrate_batch_norm` runs the network in training mode (no gradient, no weight update)
 over N batches and sets every moving mean and variance to the average of the batch
 statistics, as if computed with the final weights from the start.
+
+The trainer does this before every checkpoint it writes (`rmd_tf.train.trainer`), so that any
+checkpoint a user exports, predicts with or evaluates has statistics that fit its weights. The
+moving averages only serve inference: training normalises with each batch's own statistics,
+so replacing them changes no loss and no gradient of the run.
 """
 
 from __future__ import annotations
@@ -19,6 +24,56 @@ import numpy as np
 import tensorflow as tf
 
 from rmd_tf.model.depth_net import batch_norm_layers
+
+
+class BatchNormRecalibrator:
+    """`recalibrate_batch_norm` for one model, its forward pass traced once for every call (a
+    trainer recomputes the statistics before each checkpoint)."""
+
+    def __init__(self, model, strategy: tf.distribute.Strategy):
+        self.model, self.layers = model, batch_norm_layers(model)
+
+        def forward(batch):
+            model(tf.concat([batch["image1"], batch["image2"]], axis=0), training=True)
+
+        self.step = tf.function(lambda batch: strategy.run(forward, args=(batch,)), autograph=False)
+
+    def __call__(self, batches, count: int) -> int:
+        """Sets the moving statistics of every BN layer to their mean over `count` batches of `batches`;
+        returns the number used (fewer if the iterator ran out; 0 leaves the model unchanged)."""
+        layers = self.layers
+        momenta = [layer.momentum for layer in layers]
+        for layer in layers:
+            layer.momentum = 0.0  # each forward pass stores exactly that batch's statistics
+        before = [(layer.moving_mean.numpy(), layer.moving_variance.numpy()) for layer in layers]
+        sums = [[np.zeros(layer.moving_mean.shape), np.zeros(layer.moving_variance.shape)] for layer in layers]
+        used = 0
+        try:
+            for batch in batches:
+                if used >= count:
+                    break
+                self.step(batch)
+                for total, layer in zip(sums, layers):
+                    total[0] += layer.moving_mean.numpy()
+                    total[1] += layer.moving_variance.numpy()
+                used += 1
+        except BaseException:
+            for layer, (mean, variance) in zip(layers, before):  # never half-recomputed statistics
+                layer.moving_mean.assign(mean)
+                layer.moving_variance.assign(variance)
+            raise
+        finally:
+            for layer, momentum in zip(layers, momenta):
+                layer.momentum = momentum
+        if used:
+            for (mean, variance), layer in zip(sums, layers):
+                layer.moving_mean.assign(mean / used)
+                layer.moving_variance.assign(variance / used)
+        else:
+            for layer, (mean, variance) in zip(layers, before):
+                layer.moving_mean.assign(mean)
+                layer.moving_variance.assign(variance)
+        return used
 
 
 def recalibrate_batch_norm(model, strategy: tf.distribute.Strategy, batches, count: int) -> int:
@@ -31,31 +86,9 @@ def recalibrate_batch_norm(model, strategy: tf.distribute.Strategy, batches, cou
     Returns:
         The number of batches used (fewer if the iterator ran out; 0 leaves the model unchanged).
     """
-    layers = batch_norm_layers(model)
-    momenta = [layer.momentum for layer in layers]
-    for layer in layers:
-        layer.momentum = 0.0  # each forward pass stores exactly that batch's statistics
+    return BatchNormRecalibrator(model, strategy)(batches, count)
 
-    def forward(batch):
-        model(tf.concat([batch["image1"], batch["image2"]], axis=0), training=True)
 
-    step = tf.function(lambda batch: strategy.run(forward, args=(batch,)), autograph=False)
-    sums = [[np.zeros(layer.moving_mean.shape), np.zeros(layer.moving_variance.shape)] for layer in layers]
-    used = 0
-    try:
-        for batch in batches:
-            if used >= count:
-                break
-            step(batch)
-            for total, layer in zip(sums, layers):
-                total[0] += layer.moving_mean.numpy()
-                total[1] += layer.moving_variance.numpy()
-            used += 1
-    finally:
-        for layer, momentum in zip(layers, momenta):
-            layer.momentum = momentum
-    if used:
-        for (mean, variance), layer in zip(sums, layers):
-            layer.moving_mean.assign(mean / used)
-            layer.moving_variance.assign(variance / used)
-    return used
+def distinct_batches(pairs: int, batch_size: int) -> int:
+    """Batches of an epoch of `pairs` pairs: more would repeat pairs, adding nothing to the statistics."""
+    return max(1, -(-pairs // batch_size))

@@ -136,7 +136,15 @@ class RunConfig:
     )
     bn_recalibration_batches: int = setting(
         50, "At the end of training, recompute batch-norm statistics for the final weights "
-            "over this many un-augmented batches (0: keep the moving averages).",
+            "over this many un-augmented batches (0: keep the moving averages). At most one epoch's "
+            "batches are used: more would repeat pairs.",
+        lower_bound=0,
+    )
+    checkpoint_bn_recalibration_batches: int = setting(
+        8, "Before every other checkpoint (periodic, on a stop signal or time limit), recompute the "
+           "batch-norm statistics over this many un-augmented batches, so that any checkpoint predicts "
+           "as its weights allow (0: keep the moving averages there). Costs about a third of a training "
+           "step per batch.",
         lower_bound=0,
     )
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import keras
 import tensorflow as tf
+from absl import logging
 
 from rmd_tf.errors import FormatError
 from rmd_tf.model import build_relative_depthnet
@@ -33,4 +34,11 @@ def load_trained_model(model_dir: str | Path, checkpoint: str | None = None) -> 
         tf.train.Checkpoint(model=model).restore(path).expect_partial().assert_existing_objects_matched()
     except (tf.errors.OpError, AssertionError, ValueError) as error:
         raise FormatError(f"{path}: cannot restore the model from this checkpoint: {error}") from error
+    if Path(path).name not in run.bn_statistics():
+        logging.warning(
+            "%s: its batch-norm statistics are the training's moving averages, not recomputed for its "
+            "weights (a run from before rmd_tf recomputed them at every checkpoint, a save cut short, or "
+            "--checkpoint_bn_recalibration_batches=0); early in a run they can make predictions far off: "
+            "resume the run for a step (rmd-train with the same --model_dir and a --max_steps one higher) "
+            "to write a checkpoint with recomputed statistics", path)
     return model, config

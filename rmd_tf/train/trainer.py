@@ -28,7 +28,7 @@ from rmd_tf.errors import InputError, RmdError
 from rmd_tf.losses import TERMS
 from rmd_tf.run_dir import RunDir
 from rmd_tf.train import components
-from rmd_tf.train.batch_norm import recalibrate_batch_norm
+from rmd_tf.train.batch_norm import BatchNormRecalibrator, distinct_batches
 from rmd_tf.train.config import TrainConfig, check_before_start, differences, read_run_config, resolved_settings, write_run_config
 from rmd_tf.train.step import TrainStep, loss_from_outputs, network_input, split_views
 
@@ -49,6 +49,22 @@ def _normalise(image: tf.Tensor) -> tf.Tensor:
 def _duration(seconds: float) -> str:
     seconds = int(max(seconds, 0))
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+class StepRate:
+    """Steps per second from the end of this process's first step on: the first step traces and
+    compiles the step function (tens of seconds on a CPU), which would drag the rate and inflate
+    the ETA for most of a short run."""
+
+    def __init__(self):
+        self.first: tuple[int, float] | None = None  # (step, time) when the first step ended
+
+    def update(self, step: int, now: float) -> float | None:
+        """The rate after step `step` ended at `now`; None after the first step (no rate yet)."""
+        if self.first is None:
+            self.first = (step, now)
+            return None
+        return (step - self.first[0]) / max(now - self.first[1], 1e-9)
 
 
 class Trainer:
@@ -111,6 +127,8 @@ class Trainer:
         if self.resumed_from:
             self._restore(checkpoint)
         self.start_step = self.step
+        self.epoch_batches = distinct_batches(components.pairs_per_epoch(config.data), pipeline.batch_size)
+        self._bn_batches = None  # un-augmented batches for the statistics, built at the first save
         dataset = components.build_dataset(config.data, int(self.batches_seen.numpy()) * pipeline.batch_size)
         self.dataset = self.strategy.experimental_distribute_dataset(dataset)
         logging.info(
@@ -140,12 +158,29 @@ class Trainer:
         return int(self.optimizer.iterations.numpy())
 
     # ----------------------------------------------------------------- saving
-    def save(self) -> str | None:
-        """Writes a checkpoint unless a weight is non-finite (then the previous one stays)."""
+    def save(self, final: bool = False) -> str | None:
+        """Writes a checkpoint unless a weight is non-finite (then the previous one stays), its
+        batch-norm statistics recomputed for its weights first (`rmd_tf.train.batch_norm`).
+
+        The statistics use --bn_recalibration_batches batches for the `final` checkpoint,
+        --checkpoint_bn_recalibration_batches for any other, at most one epoch's. After a stop
+        signal the checkpoint is written first as it is and written again once the statistics
+        are recomputed: a second signal during that loses nothing. A checkpoint whose statistics
+        were recomputed is listed in the run's bn_statistics.json (`RunDir.record_bn_statistics`).
+        """
         if not all(np.all(np.isfinite(v.numpy())) for v in self.model.weights):
             logging.error("not saving step %d: the model has non-finite weights", self.step)
             return None
-        return self.manager.save(checkpoint_number=self.step)
+        run = self.config.run
+        wanted = min(run.bn_recalibration_batches if final else run.checkpoint_bn_recalibration_batches,
+                     self.epoch_batches)
+        if wanted and self.stop_requested:
+            self.manager.save(checkpoint_number=self.step)
+        used = self._recalibrate_batch_norm(wanted) if wanted else 0
+        path = self.manager.save(checkpoint_number=self.step)
+        if used:
+            self.run_dir.record_bn_statistics(path, self.step, used)
+        return path
 
     def _on_stop_signal(self, signum, frame) -> None:
         """SIGTERM or SIGINT: stop after this step with a checkpoint. A second Ctrl-C ends the process
@@ -159,15 +194,16 @@ class Trainer:
         self.stop_requested = True
 
     # -------------------------------------------------------------- summaries
-    def _scalars(self, logs: dict, steps_per_second: float) -> None:
+    def _scalars(self, logs: dict, steps_per_second: float | None) -> None:
         batch_size = self.config.data.pipeline.batch_size
         with self.writer.as_default(step=self.step):
             for name, value in logs.items():  # "loss", every term of `TERMS` and each per scale
                 if name != "finite":
                     tf.summary.scalar(f"loss/{name}", value)
             tf.summary.scalar("learning_rate", self.optimizer.learning_rate)
-            tf.summary.scalar("speed/steps_per_second", steps_per_second)
-            tf.summary.scalar("speed/images_per_second", steps_per_second * 2 * batch_size)
+            if steps_per_second is not None:
+                tf.summary.scalar("speed/steps_per_second", steps_per_second)
+                tf.summary.scalar("speed/images_per_second", steps_per_second * 2 * batch_size)
             tf.summary.scalar("nonfinite_steps", self.nonfinite_steps)
 
     def _images(self, batch) -> None:
@@ -202,14 +238,26 @@ class Trainer:
             for number, handler in previous.items():
                 signal.signal(number, handler)
 
-    def _recalibrate_batch_norm(self) -> None:
-        """Batch-norm statistics for the final weights (`rmd_tf.train.batch_norm`), on un-augmented data."""
-        data = override(self.config.data, augment=False)
-        dataset = self.strategy.experimental_distribute_dataset(components.build_dataset(data, 0))
+    def _recalibrate_batch_norm(self, count: int) -> int:
+        """Batch-norm statistics for the current weights over `count` un-augmented batches; returns
+        the batches used (0 when the data could not be read: the moving averages stay)."""
+        if self._bn_batches is None:
+            data = override(self.config.data, augment=False)
+            dataset = self.strategy.experimental_distribute_dataset(components.build_dataset(data, 0))
+            self._bn_batches = (dataset, BatchNormRecalibrator(self.model, self.strategy))
+        dataset, recalibrate = self._bn_batches
         start = time.monotonic()
-        batches = self.config.run.bn_recalibration_batches
-        used = recalibrate_batch_norm(self.model, self.strategy, iter(dataset), batches)
-        logging.info("batch-norm statistics recomputed over %d batches in %.0f s", used, time.monotonic() - start)
+        try:
+            # The first batches of the data every time: the statistics depend on the weights
+            # alone, so a resumed run ends with those of an uninterrupted one.
+            used = recalibrate(iter(dataset), count)
+        except (tf.errors.InvalidArgumentError, tf.errors.DataLossError, tf.errors.NotFoundError) as error:
+            logging.warning("batch-norm statistics not recomputed at step %d (reading the data failed: %s); "
+                            "this checkpoint keeps the moving averages", self.step, type(error).__name__)
+            self._bn_batches = None
+            return 0
+        logging.info("batch-norm statistics recomputed over %d batch(es) in %.1f s", used, time.monotonic() - start)
+        return used
 
     def _remaining_seconds(self, step: int, rate: float, elapsed: float) -> float:
         """Seconds to max_steps at the current rate, or to the time limit when that comes first."""
@@ -232,24 +280,22 @@ class Trainer:
                 f"Checkpoint: {saved}; rerun the same command to resume once it is fixed."
             ) from error
 
-    def _progress(self, logs: dict, step: int, rate: float, elapsed: float) -> None:
-        """The console line: step, total loss, each term of `TERMS`, speed and ETA."""
+    def _progress(self, logs: dict, step: int, rate: float | None, elapsed: float) -> None:
+        """The console line: step, total loss, each term of `TERMS`, speed and ETA (from the steps
+        after the first, `StepRate`; none yet after the first)."""
         terms = " ".join(f"{name} {float(logs[name]):.4f}" for name in TERMS)
-        logging.info(
-            "step %d/%d  loss %.4f  (%s)  %.2f img/s  ETA %s",
-            step,
-            self.max_steps,
-            float(logs["loss"]),
-            terms,
-            rate * 2 * self.config.data.pipeline.batch_size,
-            _duration(self._remaining_seconds(step, rate, elapsed)),
-        )
+        if rate is None:
+            speed = "img/s and ETA after the next step"
+        else:
+            speed = (f"{rate * 2 * self.config.data.pipeline.batch_size:.2f} img/s  "
+                     f"ETA {_duration(self._remaining_seconds(step, rate, elapsed))}")
+        logging.info("step %d/%d  loss %.4f  (%s)  %s", step, self.max_steps, float(logs["loss"]), terms, speed)
 
     def _loop(self) -> dict:
         run, max_minutes = self.config.run, self.config.schedule.max_minutes
         consecutive_bad, logs = 0, {}
-        start_step, start = self.step, time.monotonic()
-        last_log = start
+        start = time.monotonic()
+        last_log, step_rate = start, StepRate()
         iterator = iter(self.dataset)
         while self.step < self.max_steps and not (self.stop_requested or self.time_limit_reached):
             batch = self._next_batch(iterator)
@@ -273,7 +319,10 @@ class Trainer:
                 continue
             consecutive_bad = 0
             step, now = self.step, time.monotonic()
-            rate = (step - start_step) / max(now - start, 1e-9)
+            rate = step_rate.update(step, now)
+            if rate is None:
+                logging.info("first step in %.1f s (tracing and compiling the step function included; "
+                             "the rate and ETA leave it out)", now - start)
             if step % run.summary_every_steps == 0:
                 self._scalars(logs, rate)
             if step % run.image_summary_every_steps == 0:
@@ -286,9 +335,7 @@ class Trainer:
             if now - last_log >= run.log_every_seconds or step == self.max_steps:
                 last_log = now
                 self._progress(logs, step, rate, now - start)
-        if not self.stop_requested and run.bn_recalibration_batches > 0:
-            self._recalibrate_batch_norm()
-        saved = self.save()
+        saved = self.save(final=not self.stop_requested)
         logging.info("%s at step %d: %s", "stopped" if self.stop_requested else "finished", self.step, saved)
         return {
             "step": self.step,

@@ -65,6 +65,7 @@ RMD_TRAIN_FLAGS = {
     "log_every_seconds": ("float", 10.0),
     "max_consecutive_nonfinite": ("int", 20),
     "bn_recalibration_batches": ("int", 50),
+    "checkpoint_bn_recalibration_batches": ("int", 8),
 }
 FLAG_TYPES = {"comma separated list of strings": "list", "string enum": "enum"}
 
