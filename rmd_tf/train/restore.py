@@ -34,11 +34,19 @@ def load_trained_model(model_dir: str | Path, checkpoint: str | None = None) -> 
         tf.train.Checkpoint(model=model).restore(path).expect_partial().assert_existing_objects_matched()
     except (tf.errors.OpError, AssertionError, ValueError) as error:
         raise FormatError(f"{path}: cannot restore the model from this checkpoint: {error}") from error
-    if Path(path).name not in run.bn_statistics():
+    warn_if_statistics_are_stale(run, path)
+    return model, config
+
+
+def warn_if_statistics_are_stale(run: RunDir, path: str) -> bool:
+    """Warns, and returns True, when checkpoint `path` is not listed with recomputed batch-norm
+    statistics in the run's bn_statistics.json (`RunDir.record_bn_statistics`)."""
+    stale = Path(path).name not in run.bn_statistics()
+    if stale:
         logging.warning(
             "%s: its batch-norm statistics are the training's moving averages, not recomputed for its "
             "weights (a run from before rmd_tf recomputed them at every checkpoint, a save cut short, or "
             "--checkpoint_bn_recalibration_batches=0); early in a run they can make predictions far off: "
             "resume the run for a step (rmd-train with the same --model_dir and a --max_steps one higher) "
             "to write a checkpoint with recomputed statistics", path)
-    return model, config
+    return stale

@@ -13,6 +13,7 @@ import pytest
 import tensorflow as tf
 
 from rmd_tf.model.depth_net import batch_norm_layers
+from rmd_tf.run_dir import RunDir
 from rmd_tf.synthetic import write_stereo_dataset
 from rmd_tf.train.batch_norm import distinct_batches, recalibrate_batch_norm
 from rmd_tf.train import restore
@@ -47,27 +48,27 @@ def test_an_early_checkpoint_scores_as_its_weights_with_fresh_statistics(data, t
     assert listed == {"ckpt-2": {"step": 2, "batches": 2}, "ckpt-3": {"step": 3, "batches": 2}}
 
     early = str(run / "checkpoints" / "ckpt-2")
-    saved, _ = load_trained_model(run, early)
-    fresh, _ = load_trained_model(run, early)
-    assert recalibrate_batch_norm(fresh, tf.distribute.get_strategy(), iter(pair_batches(train)), count=10) == 2
-    scored, expected = evaluate(saved, held_out)["abs_rel"], evaluate(fresh, held_out)["abs_rel"]
+    warnings = []
+    monkeypatch.setattr(restore.logging, "warning", lambda message, *args: warnings.append(message % args))
+    model, _ = load_trained_model(run, early)  # one model, its statistics changed in place below
+    assert warnings == []  # listed in bn_statistics.json
+    scored = evaluate(model, held_out)["abs_rel"]
+    assert recalibrate_batch_norm(model, tf.distribute.get_strategy(), iter(pair_batches(train)), count=10) == 2
+    expected = evaluate(model, held_out)["abs_rel"]
     assert scored == pytest.approx(expected, rel=0.02)
 
     # What the moving averages hold after 2 steps at momentum 0.99: 0.98 of the initial (0, 1),
     # 0.02 of batch statistics (here: the recomputed ones).
-    stale, _ = load_trained_model(run, early)
-    for layer in batch_norm_layers(stale):
+    for layer in batch_norm_layers(model):
         layer.moving_mean.assign(0.0199 * layer.moving_mean.numpy())
         layer.moving_variance.assign(0.9801 + 0.0199 * layer.moving_variance.numpy())
-    assert abs(evaluate(stale, held_out)["abs_rel"] - expected) > 0.1 * expected  # the check above can fail
+    assert abs(evaluate(model, held_out)["abs_rel"] - expected) > 0.1 * expected  # the check above can fail
 
-    warnings = []
-    monkeypatch.setattr(restore.logging, "warning", lambda message, *args: warnings.append(message % args))
-    load_trained_model(run, early)
-    assert warnings == []
     (run / "checkpoints" / "bn_statistics.json").unlink()
+    assert restore.warn_if_statistics_are_stale(RunDir(run), early)
     load_trained_model(run, early)
-    assert len(warnings) == 1 and "batch-norm statistics are the training's moving averages" in warnings[0]
+    assert len(warnings) == 2 and warnings[0] == warnings[1]
+    assert "batch-norm statistics are the training's moving averages" in warnings[0]
 
 
 def test_distinct_batches_cap_the_statistics_at_one_epoch():
