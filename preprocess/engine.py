@@ -90,7 +90,6 @@ class JobSpec:
         flag_args: the app's own flags as `--name=value`, as the driver parsed them.
         process: the name of the app module's function (unit name, unit folder, payload) -> SceneResult
             (a name, not the function: a worker imports the module, whatever `__main__` is there).
-        output_dir: the job's output folder (units write <output_dir>/scenes/<unit>/).
         output_dir: the job's output folder (units write <output_dir>/scenes/<unit>/), local or
             remote (`preprocess.storage`).
         timeout_s: --unit_timeout_s (0: none).
@@ -137,12 +136,14 @@ def beam_plugins(beam_args: Sequence[str]) -> list[str]:
 
 
 # --------------------------------------------------------------- one unit
-def _unit_dir(job: JobSpec, name: str) -> str:
-    return storage.join(job.output_dir, "scenes", name)
+def unit_dir(output_dir: str | os.PathLike, name: str) -> str:
+    """<output_dir>/scenes/<name>: the folder of unit `name` of a job (local or remote)."""
+    return storage.join(output_dir, "scenes", name)
 
 
-def _result_path(job: JobSpec, name: str) -> str:
-    return storage.join(job.output_dir, "scenes", name, RESULT_FILE)
+def result_path(output_dir: str | os.PathLike, name: str) -> str:
+    """The result.json of unit `name` of a job; a done one makes a rerun skip the unit."""
+    return storage.join(unit_dir(output_dir, name), RESULT_FILE)
 
 
 def limit_threads(threads: int) -> None:
@@ -178,7 +179,7 @@ class _WorkDir:
 
     def __init__(self, job: JobSpec, name: str):
         self.remote = storage.is_remote(job.output_dir)
-        self.target = _unit_dir(job, name)
+        self.target = unit_dir(job.output_dir, name)
         for stale in (RESULT_FILE, ERROR_LOG):  # from an earlier attempt that did not finish
             storage.delete(storage.join(self.target, stale))
         if self.remote:
@@ -331,7 +332,7 @@ class _Progress(threading.Thread):
     def counts(self) -> tuple[int, int]:
         for name in self.names:
             if name not in self.seen:
-                path = _result_path(self.job, name)
+                path = result_path(self.job.output_dir, name)
                 if storage.exists(path):
                     self.seen[name] = load_finished(path) is not None
         done = sum(self.seen.values())
@@ -366,7 +367,7 @@ def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: Engin
         Every unit's result, in the order of `units`.
     """
     output_dir = job.output_dir
-    earlier = {name: load_finished(_result_path(job, name)) for name in units}
+    earlier = {name: load_finished(result_path(output_dir, name)) for name in units}
     pending = [(name, payload) for name, payload in units.items() if earlier[name] is None]
     for name in units:
         if earlier[name] is not None:
@@ -389,7 +390,7 @@ def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: Engin
             progress.log()
     results = []
     for name in units:
-        result = earlier[name] or _read_any(_result_path(job, name), name)
+        result = earlier[name] or _read_any(result_path(output_dir, name), name)
         if result.status != "done":
             logging.warning("%s: failed: %s", name, result.reason)
         results.append(result)

@@ -38,7 +38,7 @@ from absl import flags, logging
 
 from preprocess import engine, shared_flags, storage
 from preprocess.median_depth import median_depth
-from preprocess.runner import RESULT_FILE, SceneResult, exit_status, link_root, load_finished
+from preprocess.runner import SceneResult, exit_status, link_root, load_finished
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
 from rmd_tf.data.manifest import PairRecord
@@ -110,11 +110,7 @@ def read_split_file(path: str) -> list[SplitEntry]:
     """`read_split` (a frame listed twice used once) of a local or remote split file."""
     if not storage.is_remote(path):
         return read_split(storage.local(path), allow_repeats=True)
-    with tempfile.TemporaryDirectory(prefix="rmd-kitti-split-") as scratch:
-        try:
-            copy = storage.download_file(path, Path(scratch) / storage.name(path))
-        except FileNotFoundError as error:
-            raise FormatError(f"{path}: missing") from error
+    with storage.local_copy(path) as copy:
         try:
             return read_split(copy, allow_repeats=True)
         except FormatError as error:  # named after the remote file, not the copy
@@ -177,7 +173,7 @@ def finished_whole(output_dir: str, frames: dict[str, list[int]], frames_per_uni
     """The drives over `frames_per_unit` frames that a run from before the chunking finished whole
     (its result.json under `output_dir`, local or remote, says done)."""
     drives = [drive for drive, indices in frames.items() if len(indices) > frames_per_unit
-              and load_finished(storage.join(output_dir, "scenes", drive_unit(drive), RESULT_FILE)) is not None]
+              and load_finished(engine.result_path(output_dir, drive_unit(drive))) is not None]
     if drives:
         logging.info("%d drive(s) finished whole before, kept as one unit each (not cut into chunks of "
                      "--frames_per_unit=%d): %s", len(drives), frames_per_unit, ", ".join(drives))

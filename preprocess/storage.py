@@ -80,6 +80,18 @@ def exists(path: str | os.PathLike) -> bool:
     return _filesystems().exists(os.fspath(path))
 
 
+def _open_remote(path: str | os.PathLike):
+    """A remote file opened for reading, as stored (no decompression by its suffix).
+
+    Raises:
+        FileNotFoundError: when it does not exist.
+    """
+    filesystems = _filesystems()
+    if not filesystems.exists(os.fspath(path)):
+        raise FileNotFoundError(2, "No such file", os.fspath(path))
+    return filesystems.open(os.fspath(path), compression_type=_uncompressed())
+
+
 def read_bytes(path: str | os.PathLike) -> bytes:
     """The file's bytes.
 
@@ -88,10 +100,7 @@ def read_bytes(path: str | os.PathLike) -> bytes:
     """
     if not is_remote(path):
         return local(path).read_bytes()
-    filesystems = _filesystems()
-    if not filesystems.exists(os.fspath(path)):
-        raise FileNotFoundError(2, "No such file", os.fspath(path))
-    with filesystems.open(os.fspath(path), compression_type=_uncompressed()) as handle:
+    with _open_remote(path) as handle:
         return handle.read()
 
 
@@ -160,7 +169,7 @@ def download(path: str | os.PathLike, destination: Path) -> Path:
     files = list_files(path)
     if not files:
         if not exists(path):
-            raise FormatError(f"{os.fspath(path)}: does not exist")
+            raise FormatError(f"{os.fspath(path)}: missing")
         return download_file(path, destination)
     for relative in files:
         download_file(join(path, relative), destination / relative)
@@ -173,13 +182,8 @@ def download_file(path: str | os.PathLike, destination: Path) -> Path:
     if not is_remote(path):
         shutil.copyfile(local(path), destination)
         return destination
-    filesystems = _filesystems()
-    if not filesystems.exists(os.fspath(path)):
-        raise FileNotFoundError(2, "No such file", os.fspath(path))
-    with filesystems.open(os.fspath(path), compression_type=_uncompressed()) as source, \
-            open(destination, "wb") as target:
-        while chunk := source.read(_CHUNK):
-            target.write(chunk)
+    with _open_remote(path) as source, open(destination, "wb") as target:
+        shutil.copyfileobj(source, target, _CHUNK)
     return destination
 
 
@@ -210,14 +214,12 @@ def local_copy(path: str | os.PathLike) -> Iterator[Path]:
 def upload_tree(source: Path, folder: str | os.PathLike, last: Sequence[str] = ()) -> None:
     """Copies every file under the local `source` to `folder`; the names in `last` (relative to
     `source`) go last, so a reader who finds them finds everything else already there."""
-    files = sorted(p.relative_to(source).as_posix() for p in source.rglob("*") if p.is_file())
-    for relative in sorted(files, key=lambda item: item in last):
+    for relative in sorted(list_files(source), key=lambda item: item in last):
         path = join(folder, relative)
         if is_remote(path):
             with open(source / relative, "rb") as handle, \
                     _filesystems().create(path, compression_type=_uncompressed()) as target:
-                while chunk := handle.read(_CHUNK):
-                    target.write(chunk)
+                shutil.copyfileobj(handle, target, _CHUNK)
         else:
             local(path).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(source / relative, local(path))

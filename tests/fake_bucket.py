@@ -19,6 +19,16 @@ PREFIX = f"{SCHEME}://"
 ROOT_VARIABLE = "RMD_TF_FAKE_BUCKET"
 
 
+def use(monkeypatch, root: Path) -> Path:
+    """Makes the folder `root` (created) the bucket for this test and for the processes it starts,
+    which find this module on PYTHONPATH; returns `root`."""
+    root.mkdir(parents=True, exist_ok=True)
+    monkeypatch.setenv(ROOT_VARIABLE, str(root))
+    tests = str(Path(__file__).resolve().parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [tests, os.environ.get("PYTHONPATH")])))
+    return root
+
+
 def _file(path: str) -> Path:
     if not path.startswith(PREFIX):
         raise ValueError(f"not a {SCHEME} path: {path}")

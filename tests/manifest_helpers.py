@@ -1,5 +1,7 @@
-"""Records, manifests and images shared by the manifest tests (test_manifest*.py, test_validate_manifest.py)."""
+"""Records, manifests and images shared by the manifest tests (test_manifest*.py, test_validate_manifest.py),
+and a written manifest in an order that does not depend on the preprocessing's workers (`sorted_manifest`)."""
 
+import json
 import math
 
 import cv2
@@ -62,3 +64,9 @@ def break_file(root, name: str, kind: str) -> None:
     elif kind == "truncated":
         path.write_bytes(path.read_bytes()[:60])
 
+
+def sorted_manifest(path) -> dict:
+    """manifest.json as JSON, its records sorted by image pair (a job's workers finish in any order)."""
+    manifest = json.loads(path.read_text())
+    manifest["pairs"] = sorted(manifest["pairs"], key=lambda record: (record["image1"], record["image2"]))
+    return manifest

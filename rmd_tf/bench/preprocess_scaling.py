@@ -154,7 +154,6 @@ def _reuse(folder: Path, wanted: dict) -> bool:
 def write_kitti_workload(folder: Path, settings: ScalingSettings) -> Workload:
     """A KITTI raw tree of copies of rendered stereo pairs in `folder`/kitti_raw (reused when present)."""
     from rmd_tf import synthetic  # noqa: PLC0415  (rendering: imported when the part runs)
-    from rmd_tf.devkits import kitti  # noqa: PLC0415
     from rmd_tf.devkits.kitti_calibration import CAM_TO_CAM, rectified_rig_calibration_text  # noqa: PLC0415
 
     s = settings
@@ -168,9 +167,7 @@ def write_kitti_workload(folder: Path, settings: ScalingSettings) -> Workload:
             drive = f"{KITTI_DATE}/{KITTI_DATE}_drive_{d + 1:04d}_sync"
             for frame in range(s.kitti_frames_per_drive):
                 pair = pairs[(d * s.kitti_frames_per_drive + frame) % len(pairs)]
-                for camera, image in ((kitti.LEFT_CAMERA, pair.image1), (kitti.RIGHT_CAMERA, pair.image2)):
-                    synthetic.write_png(root / kitti.frame_path(drive, kitti.image_folder(camera), frame, ".png"),
-                                        image)
+                synthetic.write_kitti_frame(root, drive, frame, pair)
         # Every rendered pair has the default intrinsics of its size; indoor and outdoor differ in
         # baseline only, and triangulating with another baseline costs the same.
         calibration = rectified_rig_calibration_text(pairs[0].K, pairs[0].baseline, width, height)

@@ -26,12 +26,10 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 from absl import logging
 
 from rmd_tf import synthetic
-from rmd_tf.devkits import kitti
 from rmd_tf.devkits.kitti_calibration import CAM_TO_CAM, rectified_rig_calibration_text
 from rmd_tf.errors import RmdError
 from rmd_tf.fileio import write_text_atomic
@@ -74,13 +72,6 @@ def _fresh(folder: Path) -> Path:
     return folder
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    pixels = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
-        raise RmdError(f"could not write {path}")
-
-
 def write_stereo_rigs(root: Path, size: DataSize, seed: int) -> dict:
     """Renders `size.stereo_pairs` pairs per range into a KITTI raw tree (one drive per range)."""
     datasets = root / "datasets"
@@ -95,8 +86,7 @@ def write_stereo_rigs(root: Path, size: DataSize, seed: int) -> dict:
         for frame in range(size.stereo_pairs):
             pair = synthetic.render_stereo_pair(kind, seed + frame, size.height, size.width)
             name = f"{frame:010d}"
-            for camera, image in ((kitti.LEFT_CAMERA, pair.image1), (kitti.RIGHT_CAMERA, pair.image2)):
-                _write_png(stereo / kitti.frame_path(drive, kitti.image_folder(camera), frame, ".png"), image)
+            synthetic.write_kitti_frame(stereo, drive, frame, pair)
             (truth / kind).mkdir(parents=True, exist_ok=True)
             np.save(truth / kind / f"{name}_left.npy", pair.depth1.astype(np.float32))
             np.save(truth / kind / f"{name}_right.npy", pair.depth2.astype(np.float32))
@@ -145,7 +135,7 @@ def write_test_scenes(root: Path, size: DataSize, seed: int) -> dict[str, Path]:
         for number in range(size.test_scenes):
             scene_seed = seed + TEST_SEED_OFFSET + number
             pair = synthetic.render_stereo_pair(kind, scene_seed, size.height, size.width)
-            _write_png(folder / "image" / f"{kind}_{scene_seed}.png", pair.image1)
+            synthetic.write_png(folder / "image" / f"{kind}_{scene_seed}.png", pair.image1)
             np.save(folder / "depth" / f"{kind}_{scene_seed}.npy", pair.depth1.astype(np.float32))
         K = pair.K
         (folder / "intrinsics.txt").write_text(f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")

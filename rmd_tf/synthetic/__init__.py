@@ -20,7 +20,8 @@ Modules, each importing only those above it:
     scenes    Scene, Surface, CameraPath; rooms and streets drawn from a seed (`make_scene`)
     render    one view (`render`), `render_stereo_pair`, `render_sequence`
     writers   views on disk: PNGs, depth .npy, cameras.json (`write_stereo_pair`, `write_sequence`),
-              a sequence as a Mannequin Challenge clip (`write_mannequin_clip`)
+              a sequence as a Mannequin Challenge clip (`write_mannequin_clip`), a pair as a
+              KITTI raw frame (`write_kitti_frame`)
     dataset   stereo pairs plus their manifest (`write_stereo_dataset`, `ground_truth_depth`)
 """
 
@@ -32,6 +33,7 @@ from rmd_tf.synthetic.textures import PHOTOS
 from rmd_tf.synthetic.writers import (
     MANNEQUIN_FRAME_INTERVAL_US,
     mannequin_clip_text,
+    write_kitti_frame,
     write_mannequin_clip,
     write_png,
     write_sequence,
@@ -42,6 +44,6 @@ __all__ = [
     "DEFAULT_BASELINE", "DEFAULT_FOV_DEG", "KINDS", "MANIFEST_NAME", "MANNEQUIN_FRAME_INTERVAL_US", "PHOTOS",
     "CameraPath", "Rectangle", "Scene", "Sequence", "StereoPair", "Surface",
     "default_intrinsics", "ground_truth_depth", "look_pose", "make_scene", "mannequin_clip_text", "render",
-    "render_sequence", "render_stereo_pair", "write_mannequin_clip", "write_png", "write_sequence",
+    "render_sequence", "render_stereo_pair", "write_kitti_frame", "write_mannequin_clip", "write_png", "write_sequence",
     "write_stereo_dataset", "write_stereo_pair",
 ]

@@ -3,12 +3,14 @@ sequence also as a Mannequin Challenge clip (the released txt format plus extrac
 
 from __future__ import annotations
 
+import errno
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from rmd_tf.devkits import kitti
 from rmd_tf.synthetic.render import Sequence, StereoPair
 
 
@@ -66,13 +68,24 @@ MANNEQUIN_FRAME_INTERVAL_US = 33_366_667
 
 
 def write_png(path: str | Path, image: np.ndarray) -> Path:
-    """Writes a float RGB image [H, W, 3] in [0, 1] as an 8-bit PNG (folders created); returns the path."""
+    """Writes a float RGB image [H, W, 3] in [0, 1] as an 8-bit PNG (folders created); returns the path.
+
+    Raises:
+        OSError: naming the file, when OpenCV could not write it.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     pixels = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
     if not cv2.imwrite(str(path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
+        raise OSError(errno.EIO, "could not write the image", str(path))
     return path
+
+
+def write_kitti_frame(root: str | Path, drive: str, frame: int, pair: StereoPair) -> None:
+    """Writes a stereo pair as frame `frame` of KITTI raw drive `drive` ('<date>/<date>_drive_NNNN_sync')
+    under `root`: the left view into image_02, the right into image_03, as PNGs."""
+    for camera, image in ((kitti.LEFT_CAMERA, pair.image1), (kitti.RIGHT_CAMERA, pair.image2)):
+        write_png(Path(root) / kitti.frame_path(drive, kitti.image_folder(camera), frame, ".png"), image)
 
 
 def mannequin_clip_text(sequence: Sequence, url: str = "https://www.youtube.com/watch?v=synthetic") -> str:

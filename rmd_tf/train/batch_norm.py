@@ -65,14 +65,10 @@ class BatchNormRecalibrator:
         finally:
             for layer, momentum in zip(layers, momenta):
                 layer.momentum = momentum
-        if used:
+        if used:  # no batch ran no forward pass: the statistics are as they were
             for (mean, variance), layer in zip(sums, layers):
                 layer.moving_mean.assign(mean / used)
                 layer.moving_variance.assign(variance / used)
-        else:
-            for layer, (mean, variance) in zip(layers, before):
-                layer.moving_mean.assign(mean)
-                layer.moving_variance.assign(variance)
         return used
 
 

@@ -15,6 +15,7 @@ pairs an uninterrupted run would have seen.
 
 from __future__ import annotations
 
+import functools
 import signal
 import time
 
@@ -127,7 +128,6 @@ class Trainer:
         if self.resumed_from:
             self._restore(checkpoint)
         self.start_step = self.step
-        self.epoch_batches = distinct_batches(components.pairs_per_epoch(config.data), pipeline.batch_size)
         self._bn_batches = None  # un-augmented batches for the statistics, built at the first save
         dataset = components.build_dataset(config.data, int(self.batches_seen.numpy()) * pipeline.batch_size)
         self.dataset = self.strategy.experimental_distribute_dataset(dataset)
@@ -152,6 +152,12 @@ class Trainer:
                 f"({reason}); give the run's own settings (its flags.json) or another --model_dir"
             ) from error
         logging.info("resumed from %s at step %d", self.resumed_from, self.step)
+
+    @functools.cached_property
+    def epoch_batches(self) -> int:
+        """Distinct batches of an epoch: the most the batch-norm statistics use (read at the first save,
+        not at start-up)."""
+        return distinct_batches(components.pairs_per_epoch(self.config.data), self.config.data.pipeline.batch_size)
 
     @property
     def step(self) -> int:

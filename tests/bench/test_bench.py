@@ -129,6 +129,13 @@ def parsed(*argv) -> flags.FlagValues:
         (["--pipeline_source_size=375by1242"], "--pipeline_source_size"),
         (["--pipeline_source_size=0x1242"], "--pipeline_source_size"),
         (["--pipeline_manifests=no/such/manifest.json"], "--pipeline_manifests: no such file"),
+        # The preprocessing parts' settings (`rmd_tf.bench.preprocess_scaling`).
+        (["--preprocess_workers=1,two"], "--preprocess_workers"),
+        (["--preprocess_workers=-1,2"], "--preprocess_workers"),
+        (["--kitti_size=375by1242"], "--kitti_size"),
+        (["--mc_size=0x320"], "--mc_size"),
+        (["--preprocess_work_dir=no/such/folder/work"], "--preprocess_work_dir"),
+        (["--parts=preprocess"], "--parts"),
     ],
 )
 def test_bad_flag_values_are_named(argv, message):

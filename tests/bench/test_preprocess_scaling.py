@@ -73,22 +73,6 @@ def test_without_one_worker_the_speedup_is_over_the_first_count():
     assert two["speedup"] == pytest.approx(10 / 8) and two["speedup_over_workers"] == 0
 
 
-@pytest.mark.parametrize(
-    ("argv", "message"),
-    [
-        (["--preprocess_workers=1,two"], "--preprocess_workers"),
-        (["--preprocess_workers=-1,2"], "--preprocess_workers"),
-        (["--kitti_size=375by1242"], "--kitti_size"),
-        (["--mc_size=0x320"], "--mc_size"),
-        (["--preprocess_work_dir=no/such/folder/work"], "--preprocess_work_dir"),
-        (["--parts=preprocess"], "--parts"),
-    ],
-)
-def test_bad_flag_values_are_named(argv, message):
-    with pytest.raises(InputError, match=message):
-        bench.settings_from_flags(parsed(*argv))
-
-
 def test_the_preprocessing_parts_run_only_when_named(tmp_path):
     defaults = bench.settings_from_flags(parsed(f"--output={tmp_path}/b.json"))
     planned, _ = jobs.plan_jobs(defaults, has_gpu=False)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from manifest_helpers import sorted_manifest
 from preprocess import engine, shared_flags
 from preprocess.runner import ERROR_LOG, REPORT_FILE, RESULT_FILE
 
@@ -159,9 +160,7 @@ def test_one_or_two_workers_or_none_give_the_same_kitti_manifest(tmp_path):
                                f"--output_dir={output}", f"--num_workers={workers}"],
                               capture_output=True, text=True, timeout=300, check=False)
         assert done.returncode == 0, done.stderr[-3000:]
-        manifest = json.loads((output / "manifest.json").read_text())
-        manifest["pairs"] = sorted(manifest["pairs"], key=lambda record: (record["image1"], record["image2"]))
-        manifests[workers] = manifest
+        manifests[workers] = sorted_manifest(output / "manifest.json")
     assert len(manifests[0]["pairs"]) == 8
     assert manifests[0] == manifests[1] == manifests[2]
 

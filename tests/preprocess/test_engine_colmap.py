@@ -29,14 +29,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from manifest_helpers import sorted_manifest
 from rmd_tf.demo.workspace import DataSize, write_videos
-
-
-def sorted_manifest(path: Path) -> dict:
-    """manifest.json with its records sorted by image pair (the workers finish in any order)."""
-    manifest = json.loads(path.read_text())
-    manifest["pairs"] = sorted(manifest["pairs"], key=lambda record: (record["image1"], record["image2"]))
-    return manifest
 
 
 def sfm_outputs(input_dir: Path, output: Path, workers: int) -> dict:

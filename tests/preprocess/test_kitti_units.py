@@ -4,11 +4,11 @@ resumed, and a remote --kitti_root (a `fakebucket://` bucket, `tests/fake_bucket
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
 import pytest
+from manifest_helpers import sorted_manifest
 from test_known_pose_preprocess import run_app
 
 from preprocess import storage
@@ -18,7 +18,6 @@ from rmd_tf.demo.workspace import RIG_DATES, DataSize, write_stereo_rigs
 from rmd_tf.devkits.kitti import stereo_frames
 from rmd_tf.errors import FormatError
 
-TESTS_DIR = Path(__file__).resolve().parents[1]
 FRAMES = 3  # per drive; one drive per rig
 DRIVES = [f"{date}/{date}_drive_0001_sync" for date in RIG_DATES.values()]
 SIZE = DataSize(stereo_pairs=FRAMES, sequences=1, sequence_frames=3, test_scenes=1, height=96, width=128)
@@ -26,8 +25,7 @@ INLINE = "--num_workers=0"  # the units in the job's process: no Beam start-up
 
 
 def sorted_records(output: Path) -> list[dict]:
-    pairs = json.loads((output / MANIFEST_FILE).read_text())["pairs"]
-    return sorted(pairs, key=lambda record: (record["image1"], record["image2"]))
+    return sorted_manifest(output / MANIFEST_FILE)["pairs"]
 
 
 def unit_names(output: Path) -> list[str]:
@@ -131,10 +129,8 @@ def bucket(tmp_path, monkeypatch, kitti_root) -> Path:
     """A fakebucket holding the KITTI tree under kitti_raw/, loadable by this process and a job's."""
     import fake_bucket
 
-    folder = tmp_path / "bucket"
+    folder = fake_bucket.use(monkeypatch, tmp_path / "bucket")
     shutil.copytree(kitti_root, folder / "kitti_raw")
-    monkeypatch.setenv(fake_bucket.ROOT_VARIABLE, str(folder))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(TESTS_DIR), os.environ.get("PYTHONPATH")])))
     return folder
 
 

@@ -7,34 +7,21 @@ on a local disk being shared.
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
+import fake_bucket
 import pytest
+from test_known_pose_preprocess import run_app
 
 from preprocess import storage
 from rmd_tf import synthetic
 from rmd_tf.data.manifest import read_manifest
 
-TESTS_DIR = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture()
 def bucket(tmp_path, monkeypatch):
-    """The bucket's backing folder; the plugin imported in this process too."""
-    root = tmp_path / "bucket"
-    root.mkdir()
-    monkeypatch.setenv("RMD_TF_FAKE_BUCKET", str(root))
-    monkeypatch.syspath_prepend(str(TESTS_DIR))
-    storage.import_plugins(["fake_bucket"])
-    return root
-
-
-def run_tool(module, *args):
-    environment = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS_DIR), os.environ.get("PYTHONPATH", "")]))
-    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=600,
-                          env=environment)
+    """The bucket's backing folder, for this process (the plugin is imported) and the jobs it runs."""
+    return fake_bucket.use(monkeypatch, tmp_path / "bucket")
 
 
 def test_storage_reads_writes_and_lists_a_bucket(bucket, tmp_path):
@@ -79,12 +66,12 @@ def test_a_mannequin_job_reads_and_writes_a_bucket_and_resumes_there(bucket, tmp
     synthetic.write_mannequin_clip(local / "clips", local / "frames", "clip_a", sequence)
     storage.upload_tree(local, "fakebucket://mc/in")
     common = ["--poses=released", "--min_points=5"]
-    result = run_tool("preprocess.mannequin", f"--clips_dir={local / 'clips'}", f"--frames_dir={local / 'frames'}",
+    result = run_app("preprocess.mannequin", f"--clips_dir={local / 'clips'}", f"--frames_dir={local / 'frames'}",
                       f"--output_dir={tmp_path / 'out'}", "--num_workers=0", *common)
     assert result.returncode == 0, result.stderr[-3000:]
     remote = ["preprocess.mannequin", "--clips_dir=fakebucket://mc/in/clips", "--frames_dir=fakebucket://mc/in/frames",
               "--output_dir=fakebucket://mc/out", "--num_workers=1", "--beam_plugins=fake_bucket", *common]
-    result = run_tool(*remote)
+    result = run_app(*remote)
     assert result.returncode == 0, result.stderr[-3000:]
 
     assert storage.exists("fakebucket://mc/out/scenes/clip_a/result.json")
@@ -99,13 +86,13 @@ def test_a_mannequin_job_reads_and_writes_a_bucket_and_resumes_there(bucket, tmp
     # No unit scratch copy is left behind on the local disk.
     assert not list(Path(os.environ.get("TMPDIR", "/tmp")).glob("rmd_unit_clip_a_*"))
 
-    result = run_tool(*remote)  # a rerun finds the unit's result in the bucket
+    result = run_app(*remote)  # a rerun finds the unit's result in the bucket
     assert result.returncode == 0, result.stderr[-3000:]
     assert "clip_a: finished before, skipped" in result.stderr
 
 
 def test_a_missing_remote_input_is_one_error_line(bucket):
-    result = run_tool("preprocess.sfm", "--input_dir=fakebucket://nothing", "--output_dir=fakebucket://o",
+    result = run_app("preprocess.sfm", "--input_dir=fakebucket://nothing", "--output_dir=fakebucket://o",
                       "--beam_plugins=fake_bucket", "--num_workers=0")
     assert result.returncode == 2, result.stderr[-2000:]
     assert "error: fakebucket://nothing: input folder does not exist" in result.stderr
