@@ -75,6 +75,17 @@ class RunDir:
 
         return tf.train.latest_checkpoint(str(self.checkpoints))
 
+    def checkpoint_list(self) -> list[tuple[int, str]]:
+        """(step, prefix) of every checkpoint still kept, oldest first (the trainer numbers a
+        checkpoint by its step)."""
+        import tensorflow as tf  # noqa: PLC0415
+
+        state = tf.train.get_checkpoint_state(str(self.checkpoints))
+        if state is None:
+            return []
+        kept = [path for path in state.all_model_checkpoint_paths if os.path.isfile(f"{path}.index")]
+        return sorted((int(path.rsplit("-", 1)[-1]), path) for path in kept)
+
     def read_settings(self) -> dict[str, Any]:
         """The saved settings (flat flag names -> values).
 

@@ -3,6 +3,7 @@
 `examples.png`: one row per test image — input | predicted depth | ground truth, the two depth
 maps colour-mapped with the same range (inverse depth, near = bright), the prediction
 median-scaled to the ground truth as the metrics are. `loss.png`: the training loss per step.
+`metric_curves`: a held-out metric against the step, a panel per test set and a line per run.
 """
 
 from __future__ import annotations
@@ -72,30 +73,64 @@ def _moving_average(values: np.ndarray, window: int = 9) -> np.ndarray:
     return np.array([values[max(0, i - half): i + half + 1].mean() for i in range(len(values))])
 
 
+COLOURS = ((180, 80, 20), (40, 120, 230), (60, 160, 60), (150, 60, 150))  # BGR, one per line
+
+
+def _plot(image: np.ndarray, box: tuple[int, int, int, int], title: str,
+          lines: list[tuple[str, np.ndarray, np.ndarray, tuple[int, int, int], int]], x_label: str = "step") -> None:
+    """Draws `lines` (label, x, y, BGR colour, thickness) in `box` (left, top, right, bottom) of
+    `image`, on shared axes labelled with their ranges; a label "" has no legend entry."""
+    left, top, right, bottom = box
+    cv2.putText(image, title, (left, top - 10), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(image, (left, top), (right, bottom), (0, 0, 0), 1)
+    lines = [line for line in lines if len(line[1]) >= 1]
+    if not lines or sum(len(line[1]) for line in lines) < 2:
+        cv2.putText(image, "fewer than two points", (left + 10, (top + bottom) // 2), FONT, 0.5, (0, 0, 0), 1)
+        return
+    xs = np.concatenate([np.asarray(line[1], np.float64) for line in lines])
+    ys = np.concatenate([np.asarray(line[2], np.float64) for line in lines])
+    x_low, x_high, y_low, y_high = xs.min(), xs.max(), ys.min(), ys.max()
+    x_span, y_span = max(x_high - x_low, 1e-12), max(y_high - y_low, 1e-12)
+    legend_row = top + 16
+    for label, x, y, colour, thickness in lines:
+        px = left + (np.asarray(x, np.float64) - x_low) / x_span * (right - left)
+        py = bottom - (np.asarray(y, np.float64) - y_low) / y_span * (bottom - top)
+        points = np.stack([px, py], axis=1).round().astype(np.int32)
+        cv2.polylines(image, [points], False, colour, thickness, cv2.LINE_AA)
+        if len(points) <= 40:  # a few evaluated points: mark each
+            for point in points:
+                cv2.circle(image, tuple(int(v) for v in point), 3, colour, -1, cv2.LINE_AA)
+        if label:
+            cv2.line(image, (right - 110, legend_row - 4), (right - 90, legend_row - 4), colour, 2, cv2.LINE_AA)
+            cv2.putText(image, label, (right - 85, legend_row), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+            legend_row += 16
+    for value, row in ((y_high, top), (y_low, bottom)):
+        cv2.putText(image, f"{value:.3f}", (left - 52, row + 4), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for value, column in ((x_low, left), (x_high, right - 40)):
+        cv2.putText(image, f"{int(value)}", (column, bottom + 16), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(image, x_label, ((left + right) // 2 - 15, bottom + 32), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+
+
 def loss_curve(path: Path, steps: np.ndarray, losses: np.ndarray, size: tuple[int, int] = (640, 360)) -> None:
     """Writes the loss-per-step figure (axes with min/max labels)."""
     width, height = size
     image = np.full((height, width, 3), 255, np.uint8)
-    left, right, top, bottom = 60, 20, 30, 40
-    cv2.putText(image, "training loss (light: per logged step; dark: moving average)", (left, 20), FONT, 0.45,
-                (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.rectangle(image, (left, top), (width - right, height - bottom), (0, 0, 0), 1)
+    lines = []
     if len(steps) >= 2:
-        low, high = float(np.min(losses)), float(np.max(losses))
-        span = max(high - low, 1e-12)
-        x = left + (steps - steps[0]) / max(steps[-1] - steps[0], 1) * (width - left - right)
-        y = height - bottom - (losses - low) / span * (height - top - bottom)
-        smooth = _moving_average(losses)
-        y_smooth = height - bottom - (smooth - low) / span * (height - top - bottom)
-        for values, colour, thickness in ((y, (230, 200, 170), 1), (y_smooth, (180, 80, 20), 2)):
-            points = np.stack([x, values], axis=1).round().astype(np.int32)
-            cv2.polylines(image, [points], False, colour, thickness, cv2.LINE_AA)
-        for value, row in ((high, top), (low, height - bottom)):
-            cv2.putText(image, f"{value:.3f}", (4, row + 4), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        for step, column in ((steps[0], left), (steps[-1], width - right - 40)):
-            cv2.putText(image, f"{int(step)}", (column, height - bottom + 16), FONT, 0.4, (0, 0, 0), 1,
-                        cv2.LINE_AA)
-        cv2.putText(image, "step", (width // 2, height - 8), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    else:
-        cv2.putText(image, "fewer than two logged steps", (left + 10, height // 2), FONT, 0.5, (0, 0, 0), 1)
+        lines = [("", steps, losses, (230, 200, 170), 1), ("", steps, _moving_average(losses), COLOURS[0], 2)]
+    _plot(image, (60, 30, width - 20, height - 40), "training loss (light: per logged step; dark: moving average)",
+          lines)
+    _png(path, image)
+
+
+def metric_curves(path: Path, panels: list[tuple[str, dict[str, tuple[list[int], list[float]]]]],
+                  panel_size: tuple[int, int] = (420, 300)) -> None:
+    """Writes one plot per panel side by side: (title, {run label: (steps, values)}), a line per run."""
+    width, height = panel_size
+    image = np.full((height, width * max(len(panels), 1), 3), 255, np.uint8)
+    for index, (title, runs) in enumerate(panels):
+        lines = [(label, steps, values, COLOURS[number % len(COLOURS)], 2)
+                 for number, (label, (steps, values)) in enumerate(sorted(runs.items()))]
+        offset = index * width
+        _plot(image, (offset + 60, 30, offset + width - 15, height - 45), title, lines)
     _png(path, image)

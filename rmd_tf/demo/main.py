@@ -11,8 +11,9 @@
    or after --minutes, whichever comes first; a progress line with ETA every 10 s);
 4. exports a SavedModel;
 5. evaluates it, and the untrained network for reference, on held-out synthetic scenes of
-   both ranges and on the real Middlebury Motorcycle pair (median-scaled metrics);
-6. writes report.md and figures/ (examples.png, loss.png) into the workspace.
+   both ranges and on the real Middlebury Motorcycle pair (median-scaled metrics), and the
+   run's other kept checkpoints too: the learning curve (results/curve.csv);
+6. writes report.md and figures/ (examples.png, loss.png, curve.png) into the workspace.
 
 Rerunning the same command continues: finished steps are skipped and training resumes from
 its last checkpoint. The training flags are rmd-train's (same names and help) with the demo's
@@ -42,6 +43,7 @@ from rmd_tf.demo.workspace import (
     write_videos,
 )
 from rmd_tf.errors import InputError
+from rmd_tf.evaluation import curve
 from rmd_tf.evaluation.benchmarks.folder import Folder
 from rmd_tf.evaluation.benchmarks.middlebury import Middlebury
 from rmd_tf.evaluation.evaluate import (
@@ -70,7 +72,9 @@ DEMO_OVERRIDES = {
     "learning_rate": 1e-3,
     # ImageNet weights need a download; a local .h5/.keras file works (see the README).
     "encoder_weights": "none",
-    "checkpoint_every_steps": 100,
+    # A checkpoint every 50 steps, the last 5 kept (about 0.4 GB each): the report's learning curve.
+    "checkpoint_every_steps": 50,
+    "keep_checkpoints": 5,
     "summary_every_steps": 5,
     "image_summary_every_steps": 200,
 }
@@ -207,13 +211,41 @@ def example_rows(benchmarks: dict, module, per_range: int) -> list:
     return rows
 
 
+#: short names of the test sets in curve tables and figures
+CURVE_TITLES = {"synthetic_indoor": "held-out indoor", "synthetic_outdoor": "held-out outdoor",
+                "middlebury": "Middlebury"}
+
+
+def learning_curve(run_dir: Path, benchmarks: dict, csv_path: Path, step: int,
+                   trained: list[BenchmarkResult], untrained: list[BenchmarkResult]) -> list[dict]:
+    """Abs Rel and the rest at step 0 (untrained), at each other kept checkpoint and at the end
+    (`step`, the export's results), into `csv_path`."""
+    rows = [r for r in curve.read_curve(csv_path) if r["step"] not in (0, step)]
+    rows += curve.result_rows("demo", 0, untrained) + curve.result_rows("demo", step, trained)
+    curve.write_curve(csv_path, rows)
+    return curve.evaluate_checkpoints(run_dir, benchmarks, "demo", csv_path)
+
+
+def curve_section(rows: list[dict], benchmarks: dict) -> list[str]:
+    steps = sorted({r["step"] for r in rows})
+    return [
+        "", "## Learning curve (`results/curve.csv`)", "",
+        (f"Median-scaled Abs Rel on the same held-out test sets at step 0 (untrained), at each checkpoint the "
+         f"run kept and at the end ({len(steps)} points); every checkpoint's batch-norm statistics are "
+         "recomputed for its weights when it is saved."), "",
+        curve.curve_table(rows, "abs_rel", CURVE_TITLES, order=list(benchmarks)).rstrip("\n"),
+        "", "![learning curve](figures/curve.png)",
+    ]
+
+
 def _metrics_rows(label: str, results: list[BenchmarkResult]) -> list[str]:
     return [f"| {r.title} | {label} | {len(r.scores)} | " + " | ".join(f"{r.mean[m]:.3f}" for m in METRICS) + " |"
             for r in results]
 
 
 def report(root: Path, timings: dict, data: dict, preprocessing: dict, training: dict, export: Path,
-           trained: list[BenchmarkResult], untrained: list[BenchmarkResult], config: TrainConfig) -> str:
+           trained: list[BenchmarkResult], untrained: list[BenchmarkResult], config: TrainConfig,
+           curve_lines: list[str]) -> str:
     lines = [
         "# rmd-demo report", "",
         f"Workspace `{root}`, written {time.strftime('%Y-%m-%d %H:%M')}. Every number below comes from this run.",
@@ -261,6 +293,7 @@ def report(root: Path, timings: dict, data: dict, preprocessing: dict, training:
     ]
     for trained_result, untrained_result in zip(trained, untrained):
         lines += _metrics_rows("trained", [trained_result]) + _metrics_rows("untrained", [untrained_result])
+    lines += curve_lines
     lines += [
         "", "![examples](figures/examples.png)", "", "![loss](figures/loss.png)", "",
         "## Next", "",
@@ -328,20 +361,27 @@ def run_demo(config: TrainConfig) -> int:
     untrained = untrained_module(config)
     trained_results = evaluate_all(benchmarks, module, root / "results" / "trained")
     untrained_results = evaluate_all(benchmarks, untrained, root / "results" / "untrained")
+    curve_rows = learning_curve(run_dir, benchmarks, root / "results" / "curve.csv", training["step"],
+                                trained_results, untrained_results)
     summary = {
         "trained": {r.key: r.mean for r in trained_results},
         "untrained": {r.key: r.mean for r in untrained_results},
         "training": {k: v for k, v in training.items() if k != "checkpoint"},
         "export": str(export),
+        "curve": {key: dict(zip(*curve.series(curve_rows, key)["demo"])) for key in benchmarks},
     }
     write_text_atomic(root / "results" / "summary.json", json.dumps(summary, indent=1) + "\n")
     lap("evaluate")
     (root / "figures").mkdir(exist_ok=True)
     figures.example_grid(root / "figures" / "examples.png", example_rows(benchmarks, module, FLAGS.examples))
     figures.loss_curve(root / "figures" / "loss.png", *loss_history(run_dir))
+    figures.metric_curves(root / "figures" / "curve.png",
+                          [(f"{CURVE_TITLES.get(key, key)}: Abs Rel (median-scaled)", curve.series(curve_rows, key))
+                           for key in benchmarks])
     lap("figures")
     write_text_atomic(root / "report.md", report(root, timings, data, preprocessing, training, export,
-                                                 trained_results, untrained_results, config))
+                                                 trained_results, untrained_results, config,
+                                                 curve_section(curve_rows, benchmarks)))
     print(f"[rmd-demo] report:      {root / 'report.md'}")
     print(f"[rmd-demo] figures:     {root / 'figures'}")
     print(f"[rmd-demo] SavedModel:  {export}")

@@ -30,12 +30,22 @@ def load_trained_model(model_dir: str | Path, checkpoint: str | None = None) -> 
         raise FormatError(f"{model_dir}: the run has no checkpoint yet")
     keras.mixed_precision.set_global_policy("float32")
     model = build_relative_depthnet((config.data.pipeline.height, config.data.pipeline.width))
+    restore_weights(model, run, path)
+    return model, config
+
+
+def restore_weights(model: keras.Model, run: RunDir, path: str) -> None:
+    """Loads checkpoint `path` of `run` into `model` (built for the run's size), warning when its
+    batch-norm statistics are stale; a model can be reused this way for each of a run's checkpoints.
+
+    Raises:
+        FormatError: naming the checkpoint when it does not fit the model.
+    """
     try:
         tf.train.Checkpoint(model=model).restore(path).expect_partial().assert_existing_objects_matched()
     except (tf.errors.OpError, AssertionError, ValueError) as error:
         raise FormatError(f"{path}: cannot restore the model from this checkpoint: {error}") from error
     warn_if_statistics_are_stale(run, path)
-    return model, config
 
 
 def warn_if_statistics_are_stale(run: RunDir, path: str) -> bool:

@@ -47,6 +47,14 @@ def test_tiny_demo_writes_every_artefact(tmp_path):
     examples = cv2.imread(str(tmp_path / "figures" / "examples.png"))
     assert examples is not None and examples.shape[0] > 3 * 64 and examples.shape[1] == 3 * 256
     assert cv2.imread(str(tmp_path / "figures" / "loss.png")) is not None
+    # The learning curve: untrained (step 0) and the end, on every test set, in the report too.
+    assert cv2.imread(str(tmp_path / "figures" / "curve.png")).shape[1] == 3 * 420
+    assert summary["curve"]["middlebury"] == {
+        "0": pytest.approx(summary["untrained"]["middlebury"]["abs_rel"], rel=1e-5),
+        "2": pytest.approx(summary["trained"]["middlebury"]["abs_rel"], rel=1e-5)}
+    curve_rows = (tmp_path / "results" / "curve.csv").read_text().splitlines()
+    assert curve_rows[0].startswith("run,step,benchmark,images,abs_rel") and len(curve_rows) == 1 + 2 * 3
+    assert "## Learning curve" in report and "| 2 | " in report and "![learning curve](figures/curve.png)" in report
     loaded = tf.saved_model.load(summary["export"])
     depth = loaded.signatures["serve_uint8"](images=tf.zeros([1, 50, 70, 3], tf.uint8))["relative_depth"]
     assert depth.shape == (1, 50, 70, 1) and np.all(np.isfinite(depth.numpy()))

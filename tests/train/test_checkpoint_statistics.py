@@ -4,7 +4,8 @@ Batch norm's moving averages (momentum 0.99) lag the weights early in a run, so 
 recomputes the statistics before each checkpoint (`Trainer.save`). The test takes the
 checkpoint of step 2 of a run at lr 1e-3 from a random encoder, where the moving averages are
 furthest off, and scores it on held-out scenes against the same weights with statistics
-recomputed afresh over every training pair.
+recomputed afresh over every training pair, both as the loss's evaluation sees it and as a
+learning curve (`rmd_tf.evaluation.curve`, what `rmd-evaluate --checkpoint=` does) scores it.
 """
 
 import json
@@ -12,6 +13,10 @@ import json
 import pytest
 import tensorflow as tf
 
+from rmd_tf.demo.workspace import DataSize, write_test_scenes
+from rmd_tf.evaluation import curve
+from rmd_tf.evaluation.benchmarks.folder import Folder
+from rmd_tf.export.saved_model import DepthExport
 from rmd_tf.model.depth_net import batch_norm_layers
 from rmd_tf.run_dir import RunDir
 from rmd_tf.synthetic import write_stereo_dataset
@@ -50,12 +55,20 @@ def test_an_early_checkpoint_scores_as_its_weights_with_fresh_statistics(data, t
     early = str(run / "checkpoints" / "ckpt-2")
     warnings = []
     monkeypatch.setattr(restore.logging, "warning", lambda message, *args: warnings.append(message % args))
+    scenes = {"indoor": Folder(write_test_scenes(tmp_path, DataSize(test_scenes=2, height=HEIGHT, width=WIDTH),
+                                                 seed=40)["indoor"])}
+    rows = curve.evaluate_checkpoints(run, scenes, "run", tmp_path / "curve.csv")
+    assert [(r["step"], r["benchmark"]) for r in rows] == [(2, "indoor"), (3, "indoor")]
     model, _ = load_trained_model(run, early)  # one model, its statistics changed in place below
     assert warnings == []  # listed in bn_statistics.json
     scored = evaluate(model, held_out)["abs_rel"]
     assert recalibrate_batch_norm(model, tf.distribute.get_strategy(), iter(pair_batches(train)), count=10) == 2
     expected = evaluate(model, held_out)["abs_rel"]
     assert scored == pytest.approx(expected, rel=0.02)
+    fresh = curve.score_rows("fresh", 2, scenes, DepthExport(model, HEIGHT, WIDTH))[0]["abs_rel"]
+    assert rows[0]["abs_rel"] == pytest.approx(fresh, rel=0.02)  # the curve's point at step 2
+    monkeypatch.setattr(curve, "score_rows", lambda *args: pytest.fail("evaluated again"))
+    assert curve.evaluate_checkpoints(run, scenes, "run", tmp_path / "curve.csv") == rows  # a rerun: nothing new
 
     # What the moving averages hold after 2 steps at momentum 0.99: 0.98 of the initial (0, 1),
     # 0.02 of batch statistics (here: the recomputed ones).
