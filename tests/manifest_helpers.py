@@ -47,8 +47,8 @@ def good_manifest(root, count: int = 2) -> mf.Manifest:
     return mf.Manifest("demo", pairs)
 
 
-def written(root, manifest: mf.Manifest):
-    path = root / "manifest.json"
+def written(root, manifest: mf.Manifest, name: str = "manifest.json"):
+    path = root / name
     mf.write_manifest(path, manifest)
     return path
 

@@ -17,6 +17,26 @@ Format (UTF-8 JSON), version 1, one pair record per line so files stay greppable
   pose translation. `num_points1/2` (optional): how many points μ came from.
 * `dataset`: the record's source data set ("kitti", "mannequin", "synthetic", ...).
 
+Version 2 adds an optional top-level `views` array after `pairs`, one view per line: every
+usable view of the moving-camera scenes with its candidate partners, so that training can draw
+views and partners afresh each epoch (the paper's per-scene view sampling)::
+
+    "views": [
+    {"scene": "clip_0001", "image": "clip_0001/images/00012.png", "K": [[...], ... 3x3],
+     "cam_from_world": [[...], ... 4x4], "median_depth": 2.31, "height": 720, "width": 1280,
+     "dataset": "mannequin", "num_points": 640, "partners": [3, 4, 7]}
+    ]
+
+* `cam_from_world`: the view's pose in the scene's frame (OpenCV axes; the units of μ).
+* `partners`: the views of the same scene that meet the pair criterion with this one
+  (`preprocess.pairs`), as positions among that scene's views in file order (0 = the scene's
+  first view in `views`); may be empty.
+* `pairs` holds, as in version 1, one chosen pair per view (the closest to the target
+  baseline), for tools that read pairs only and for data sets trained on without sampling.
+
+A manifest without views is written as version 1, so that readers from before version 2
+still read it; version 1 files are read as before.
+
 Reading is strict about structure and types (unknown fields are errors, so a misspelt
 optional field is not silently dropped) but accepts the non-standard JSON tokens NaN and
 Infinity, so that the validator can name the record that holds them. Writing refuses
@@ -43,15 +63,20 @@ from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_text_atomic
 
 __all__ = [
-    "FORMAT", "VERSION", "SUPPORTED_VERSIONS", "PairRecord", "Manifest", "read_manifest",
+    "FORMAT", "VERSION", "SUPPORTED_VERSIONS", "PairRecord", "ViewRecord", "Manifest", "read_manifest",
     "write_manifest",
 ]
 
 FORMAT = "rmd_tf.manifest"
-VERSION = 1
-SUPPORTED_VERSIONS = (1,)
+VERSION = 2  # the newest; a manifest without views is written as version 1
+SUPPORTED_VERSIONS = (1, 2)
 
 _TOP_LEVEL_FIELDS = ("format", "version", "dataset", "pairs")
+_VIEWS_FIELD = "views"  # version 2 only
+_VIEW_REQUIRED_FIELDS = ("scene", "image", "K", "cam_from_world", "median_depth", "height", "width", "dataset",
+                         "partners")
+_VIEW_OPTIONAL_FIELDS = ("num_points",)
+_VIEW_MATRIX_SIZES = {"K": 3, "cam_from_world": 4}
 _REQUIRED_FIELDS = (
     "scene", "image1", "image2", "K1", "K2", "T_2_from_1",
     "median_depth1", "median_depth2", "height", "width", "dataset",
@@ -147,13 +172,84 @@ class PairRecord:
         return cls(**values)
 
 
+@dataclasses.dataclass(eq=False)
+class ViewRecord:
+    """One view of a moving-camera scene with its candidate partners (version 2, see the module
+    docstring)."""
+
+    scene: str
+    image: str
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    median_depth: float
+    height: int
+    width: int
+    dataset: str
+    partners: list[int]
+    num_points: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in _VIEW_MATRIX_SIZES:
+            try:
+                setattr(self, name, np.array(getattr(self, name), dtype=np.float64))
+            except (TypeError, ValueError) as error:
+                raise InputError(f"ViewRecord.{name} is not a numeric matrix: {error}") from error
+        self.partners = [int(p) for p in self.partners]
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, ViewRecord):
+            return NotImplemented
+        return all(_same(getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(self))
+
+    def to_json(self, where: str = "ViewRecord") -> dict:
+        """The view as its JSON object (raises InputError for a matrix of the wrong shape)."""
+        data = {}
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, np.ndarray):
+                size = _VIEW_MATRIX_SIZES[field.name]
+                if value.shape != (size, size):
+                    raise InputError(f"{where}.{field.name} must be {size}x{size}, got {value.shape}")
+                value = value.tolist()
+            elif isinstance(value, (np.integer, np.floating)):
+                value = value.item()
+            if value is not None or field.name not in _VIEW_OPTIONAL_FIELDS:
+                data[field.name] = value
+        return data
+
+    @classmethod
+    def from_json(cls, item: object, where: str) -> ViewRecord:
+        """Parses one JSON view strictly, as `PairRecord.from_json` does a pair."""
+        item = _expect(item, dict, "an object", where)
+        if isinstance(item.get("scene"), str):
+            where += f" (scene {item['scene']!r})"
+        _check_fields(item, _VIEW_REQUIRED_FIELDS, _VIEW_OPTIONAL_FIELDS, where)
+        values = {}
+        for name, value in item.items():
+            at = f"{where}, field {name!r}"
+            if name in ("scene", "image", "dataset"):
+                values[name] = _expect(value, str, "a string", at)
+            elif name in _VIEW_MATRIX_SIZES:
+                values[name] = _matrix(value, _VIEW_MATRIX_SIZES[name], at)
+            elif name == "median_depth":
+                values[name] = float(_expect(value, (int, float), "a number", at))
+            elif name == "partners":
+                _expect(value, list, "an array of integers", at)
+                values[name] = [_expect(p, int, "an integer", f"{at}[{i}]") for i, p in enumerate(value)]
+            else:
+                values[name] = _expect(value, int, "an integer", at)
+        return cls(**values)
+
+
 @dataclasses.dataclass
 class Manifest:
-    """A data set's list of pairs. `path` is the file it was read from (None if built in memory)."""
+    """A data set's list of pairs, and (version 2) its views with their candidate partners.
+    `path` is the file it was read from (None if built in memory)."""
 
     dataset: str
     pairs: list[PairRecord]
     path: Path | None = dataclasses.field(default=None, compare=False)
+    views: list[ViewRecord] = dataclasses.field(default_factory=list)
 
     @property
     def root(self) -> Path | None:
@@ -194,11 +290,13 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         raise FormatError(
             f"{path}: unsupported manifest version {version!r}; supported: {supported}"
         )
-    _check_fields(data, _TOP_LEVEL_FIELDS, (), f"{path}")
+    _check_fields(data, _TOP_LEVEL_FIELDS, (_VIEWS_FIELD,) if version >= 2 else (), f"{path}")
     dataset = _expect(data["dataset"], str, "a string", f"{path}: field 'dataset'")
     pairs = _expect(data["pairs"], list, "an array", f"{path}: field 'pairs'")
     records = [PairRecord.from_json(item, f"{path}: pairs[{index}]") for index, item in enumerate(pairs)]
-    return Manifest(dataset, records, path)
+    views = _expect(data.get(_VIEWS_FIELD, []), list, "an array", f"{path}: field 'views'")
+    views = [ViewRecord.from_json(item, f"{path}: views[{index}]") for index, item in enumerate(views)]
+    return Manifest(dataset, records, path, views)
 
 
 def _check_fields(item: dict, required: Sequence[str], optional: Sequence[str], where: str) -> None:
@@ -252,15 +350,19 @@ def write_manifest(path: str | os.PathLike, manifest: Manifest) -> None:
 
 def manifest_text(manifest: Manifest) -> str:
     """The manifest file's text, one record per line (`write_manifest`; raises as it does)."""
-    header = json.dumps({"format": FORMAT, "version": VERSION, "dataset": manifest.dataset})
-    lines = [_record_json(record, index) for index, record in enumerate(manifest.pairs)]
-    return header[:-1] + ', "pairs": [\n' + ",\n".join(lines) + "\n]}\n"
+    version = 2 if manifest.views else 1
+    header = json.dumps({"format": FORMAT, "version": version, "dataset": manifest.dataset})
+    lines = [_record_json(record, f"pairs[{index}]") for index, record in enumerate(manifest.pairs)]
+    text = header[:-1] + ', "pairs": [\n' + ",\n".join(lines) + "\n]"
+    if manifest.views:
+        views = [_record_json(view, f"views[{index}]") for index, view in enumerate(manifest.views)]
+        text += ', "views": [\n' + ",\n".join(views) + "\n]"
+    return text + "}\n"
 
 
-def _record_json(record: PairRecord, index: int) -> str:
-    data = record.to_json(f"pairs[{index}]")
+def _record_json(record: PairRecord | ViewRecord, where: str) -> str:
+    data = record.to_json(where)
     try:
         return json.dumps(data, allow_nan=False, ensure_ascii=False)
     except (ValueError, TypeError) as error:
-        where = f"pairs[{index}] (scene {record.scene!r})"
-        raise InputError(f"{where} cannot be written: {error}") from error
+        raise InputError(f"{where} (scene {record.scene!r}) cannot be written: {error}") from error

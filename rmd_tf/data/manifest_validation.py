@@ -24,7 +24,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import cv2
 import numpy as np
 
-from rmd_tf.data.manifest import Manifest, PairRecord
+from rmd_tf.data.manifest import Manifest, PairRecord, ViewRecord
 from rmd_tf.errors import FormatError, InputError
 
 # Largest accepted max |R^T R - I| of a pose rotation; poses printed with ~6 digits pass.
@@ -41,11 +41,12 @@ class Problem:
     scene: str | None
     field: str
     message: str
+    section: str = "pairs"  # what `index` counts in: "pairs", or "views" (version 2)
 
     def __str__(self) -> str:
         if self.index is None:
             return f"{self.field}: {self.message}"
-        return f"pairs[{self.index}] (scene {self.scene!r}) {self.field}: {self.message}"
+        return f"{self.section}[{self.index}] (scene {self.scene!r}) {self.field}: {self.message}"
 
 
 class ManifestError(FormatError):
@@ -102,6 +103,43 @@ def validate_manifest(
             found += [(name, message) for message in messages]
         scene = record.scene if isinstance(record.scene, str) else None
         problems += [Problem(index, scene, field, message) for field, message in found]
+    return problems + _views_problems(manifest.views, root, check_images, decode, min_size, checked)
+
+
+def _views_problems(views: Sequence[ViewRecord], root: Path | None, check_images: bool, decode: bool,
+                    min_size: tuple[int, int] | None, checked: dict) -> list[Problem]:
+    """The problems of version 2's views: as a pair's fields, plus partners that name no other
+    view of the scene."""
+    position, per_scene = [], {}
+    for view in views:
+        position.append(per_scene.get(view.scene, 0))
+        per_scene[view.scene] = position[-1] + 1
+    problems = []
+    for index, view in enumerate(views):
+        found = []
+        for name in ("scene", "dataset"):
+            if not isinstance(getattr(view, name), str) or not getattr(view, name):
+                found.append((name, "must be a non-empty string"))
+        for name in ("height", "width"):
+            if not _is_int(getattr(view, name)):
+                found.append((name, f"must be a positive integer, got {getattr(view, name)!r}"))
+        found += [("K", m) for m in _intrinsics_problems(view.K, view.height, view.width)]
+        found += [("cam_from_world", m) for m in _pose_problems(view.cam_from_world)]
+        if not (_is_number(view.median_depth) and math.isfinite(view.median_depth) and view.median_depth > 0):
+            found.append(("median_depth", f"must be a finite number > 0, got {view.median_depth!r}"))
+        if view.num_points is not None and not _is_int(view.num_points, minimum=0):
+            found.append(("num_points", f"must be a non-negative integer, got {view.num_points!r}"))
+        count = per_scene.get(view.scene, 0)
+        wrong = [p for p in view.partners if not (_is_int(p, minimum=0) and p < count) or p == position[index]]
+        if wrong:
+            found.append(("partners", f"{wrong} name no other of the scene's {count} view(s) (positions 0.."
+                                      f"{count - 1}, this view is {position[index]})"))
+        if min_size is not None and _is_smaller(view, min_size):
+            found.append(("height", f"image is {view.width}x{view.height} (WxH), smaller than the training size "
+                                    f"{min_size[1]}x{min_size[0]}"))
+        found += [("image", m) for m in _image_problems(view, "image", root, check_images, decode, checked)]
+        scene = view.scene if isinstance(view.scene, str) else None
+        problems += [Problem(index, scene, field, message, "views") for field, message in found]
     return problems
 
 

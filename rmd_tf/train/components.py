@@ -104,11 +104,17 @@ def views_per_scene(config: DataConfig) -> list[int | None]:
 
 
 def pairs_per_epoch(config: DataConfig) -> int:
-    """Pairs in one epoch: every pair of each manifest, or views_per_scene per scene."""
+    """Pairs in one epoch: every pair of each manifest, or views_per_scene per scene (of the scenes
+    with a view that has a partner, for a manifest with views)."""
     total = 0
     for path, views in zip(config.manifests, views_per_scene(config)):
         manifest = read_manifest(path)
-        total += len(manifest.pairs) if views is None else views * len({p.scene for p in manifest.pairs})
+        if views is None:
+            total += len(manifest.pairs)
+        elif manifest.views:
+            total += views * len({view.scene for view in manifest.views if view.partners})
+        else:
+            total += views * len({pair.scene for pair in manifest.pairs})
     return total
 
 
@@ -123,7 +129,9 @@ def total_steps(config: TrainConfig) -> int:
 def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:
     """The mixed, augmented pair batches, starting `skip_pairs` into the stream."""
     check_manifests_exist(config)
-    logging.info("data: %s, weights %s", config.manifests, config.manifest_weights or "equal")
+    mixing = ("union at natural sizes" if config.manifest_mixing == "union"
+              else f"weights {config.manifest_weights or 'equal'}")
+    logging.info("data: %s, %s", config.manifests, mixing)
     return make_dataset(
         config.manifests,
         config.manifest_weights or None,
@@ -131,4 +139,5 @@ def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:
         skip_bad_records=config.skip_bad_records,
         views_per_scene=views_per_scene(config),
         skip_pairs=skip_pairs,
+        mixing=config.manifest_mixing,
     )

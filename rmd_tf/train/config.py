@@ -44,7 +44,14 @@ class DataConfig:
     )
     manifest_weights: list = setting(
         default_factory=list, item_type=float,
-        help="Mixing weight of each manifest (default: equal), e.g. 1,1 for MC+KITTI balanced.",
+        help="Mixing weight of each manifest (default: equal), e.g. 1,1 for MC+KITTI balanced; with "
+             "--manifest_mixing=weights only.",
+    )
+    manifest_mixing: str = setting(
+        "weights", "How several manifests are mixed: weights (each pair from a manifest drawn by "
+                   "--manifest_weights) | union (each epoch the union of the manifests' epochs at their natural "
+                   "sizes, shuffled together: the paper's MC + KITTI, what its flag files use).",
+        choices=("weights", "union"),
     )
     views_per_scene: int = setting(
         40, "Pairs drawn per scene and epoch for moving-camera data sets (paper: 40 per MC scene).",
@@ -182,6 +189,9 @@ def check_before_start(config: TrainConfig) -> None:
     """The checks that need no TensorFlow, made before it is imported: the manifests exist, the run
     folder is a folder and a run already there has readable settings (InputError/FormatError)."""
     check_manifests_exist(config.data)
+    if config.data.manifest_mixing == "union" and config.data.manifest_weights:
+        raise InputError("--manifest_weights mixes the manifests by ratio, --manifest_mixing=union at their "
+                         "natural sizes: give one or the other")
     run = RunDir(config.run.model_dir)
     if run.path.exists() and not run.path.is_dir():
         raise InputError(f"--model_dir={run.path} is a file, not a run folder")

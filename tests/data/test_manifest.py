@@ -161,8 +161,9 @@ def read_error(tmp_path, data) -> str:
 def test_read_errors_name_the_problem(tmp_path):
     assert ":2:" in read_error(tmp_path, '{"format": "rmd_tf.manifest",\n "version": 1,,}')
     assert "'format'" in read_error(tmp_path, raw(format="something.else"))
-    message = read_error(tmp_path, raw(version=2))
-    assert "version 2" in message and "supported: 1" in message
+    message = read_error(tmp_path, raw(version=3))
+    assert "version 3" in message and "supported: 1, 2" in message
+    assert "unknown field(s) views" in read_error(tmp_path, raw(views=[]))  # views came with version 2
     assert "version 1.0" in read_error(tmp_path, raw(version=1.0))
     assert "object" in read_error(tmp_path, "[1, 2]")
     assert "unknown field(s) extra" in read_error(tmp_path, raw(extra=1))
@@ -207,3 +208,39 @@ def test_read_accepts_nan_so_the_validator_can_name_it(tmp_path):
     path.write_text(json.dumps(data))
     problems = mv.validate_manifest(mf.read_manifest(path), check_images=False)
     assert [(p.index, p.field) for p in problems] == [(0, "median_depth1")]
+
+
+# ------------------------------------------------------------- version 2: views
+def view(scene="scene0", image="a.png", partners=(1,), **changes) -> mf.ViewRecord:
+    fields = dict(scene=scene, image=image, K=K, cam_from_world=np.eye(4), median_depth=2.5, height=HEIGHT,
+                  width=WIDTH, dataset="sfm", partners=list(partners))
+    fields.update(changes)
+    return mf.ViewRecord(**fields)
+
+
+def test_views_make_a_version_2_file_that_reads_back_and_without_views_version_1_stays(tmp_path):
+    views = [view(image="a.png", partners=[1]), view(image="b.png", partners=[0], num_points=40,
+                                                     cam_from_world=np.diag([1.0, 1.0, 1.0, 1.0]) + 0.5 * np.eye(4, k=3))]
+    manifest = mf.Manifest("sfm", good_manifest(tmp_path).pairs, views=views)
+    path = written(tmp_path, manifest)
+    text = path.read_text(encoding="utf-8")
+    assert text.startswith('{"format": "rmd_tf.manifest", "version": 2, "dataset": "sfm", "pairs": [\n')
+    assert '"views": [\n{"scene": "scene0", "image": "a.png"' in text and text.count("\n") == 2 + 2 + 2 + 1
+    back = mf.read_manifest(path)
+    assert back == manifest and back.views[1].num_points == 40 and back.views[0].num_points is None
+    assert back.views[1].cam_from_world[0, 3] == 0.5 and back.views[0].partners == [1]
+    plain = written(tmp_path, mf.Manifest("sfm", manifest.pairs), "plain.json")
+    assert json.loads(plain.read_text())["version"] == 1 and "views" not in json.loads(plain.read_text())
+
+
+@pytest.mark.parametrize("field, value, expected", [
+    ("partners", [0.5], "field 'partners'[0]: expected an integer"),
+    ("partners", None, "field 'partners': expected an array of integers"),
+    ("cam_from_world", np.eye(3).tolist(), "field 'cam_from_world': expected a 4x4 array"),
+    ("image", None, "field 'image': expected a string"),
+])
+def test_a_bad_view_is_named(tmp_path, field, value, expected):
+    item = view().to_json()
+    item[field] = value
+    message = read_error(tmp_path, raw(version=2, views=[item]))
+    assert "views[0] (scene 'scene0')" in message and expected in message

@@ -26,6 +26,7 @@ EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 RMD_TRAIN_FLAGS = {
     "manifests": ("list", []),
     "manifest_weights": ("list", []),
+    "manifest_mixing": ("enum", "weights"),  # added with the union of manifests (the paper's MC + KITTI)
     "model_dir": ("string", ""),
     "height": ("int", 256),
     "width": ("int", 512),
@@ -212,6 +213,9 @@ def test_every_experiment_flag_file_builds_a_config(path):
     assert config.data.pipeline.height == int(height.split("=")[1])
     if "--manifest_weights=1,1" in text:
         assert config.data.manifest_weights == [1.0, 1.0]
+    if len(config.data.manifests) > 1 and not path.stem.startswith("cpu_"):
+        # The paper's MC + KITTI: one set at the natural sizes ("their sizes are comparable").
+        assert config.data.manifest_mixing == "union" and not config.data.manifest_weights
 
 
 def test_the_demo_trains_with_overrides_of_rmd_trains_settings():
@@ -219,7 +223,7 @@ def test_the_demo_trains_with_overrides_of_rmd_trains_settings():
 
     assert DEMO_TRAINING == override(TrainConfig(), height=96, width=128, batch_size=4, max_steps=2000,
                                      max_minutes=10.0, learning_rate=1e-3, encoder_weights="none",
-                                     checkpoint_every_steps=100, summary_every_steps=5,
+                                     checkpoint_every_steps=50, keep_checkpoints=5, summary_every_steps=5,
                                      image_summary_every_steps=200)
     values = flags.FlagValues()
     config_flags.define_flags(DEMO_TRAINING, values, only=TRAINING_FLAGS)
@@ -236,3 +240,17 @@ def test_pair_criteria_flags_come_from_its_fields():
     values(["rmd-sfm", "--max_rotation_deg=10"])
     assert config_flags.from_flags(PairCriteria, values) == PairCriteria(max_rotation_deg=10.0)
     assert values["min_covisibility"].help == "Smallest fraction of shared sparse points of a training pair."
+
+
+def test_weights_and_the_union_are_refused_together_before_anything_starts(tmp_path):
+    from rmd_tf.errors import InputError
+    from rmd_tf.train.config import check_before_start
+
+    manifest = tmp_path / "manifest.json"
+    manifest.write_text("{}")
+    config = override(TrainConfig(), manifests=[str(manifest)] * 2, manifest_weights=[1.0, 1.0],
+                      manifest_mixing="union", model_dir=str(tmp_path / "run"))
+    with pytest.raises(InputError, match="--manifest_weights mixes the manifests by ratio"):
+        check_before_start(config)
+    check_before_start(override(config, manifest_weights=[]))
+    assert not (tmp_path / "run").exists()
