@@ -143,7 +143,7 @@ def sfm_clip(clip_frames_: list[Frame], frame_dir: Path, scene_dir: Path) -> lis
 
 
 def process_clip(scene: str, scene_dir: Path, clip_path: Path | str) -> SceneResult:
-    """One clip's μ and pairs; a remote clip and its frames are copied here first."""
+    """One clip's μ, pairs and views; a remote clip and its frames are copied here first."""
     with storage.local_copy(clip_path) as local_clip, \
             storage.local_copy(storage.join(FLAGS.frames_dir, scene)) as frame_dir:
         return _process_local_clip(scene, scene_dir, local_clip, frame_dir)

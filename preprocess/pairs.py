@@ -14,7 +14,11 @@ reconstruction's units are arbitrary:
   >= min_covisibility (default 0.3), when point ids are known.
 
 Each view gets the valid partner whose baseline ratio is closest to
-target_baseline_ratio (default 0.08); duplicate pairs are kept once.
+target_baseline_ratio (default 0.08); duplicate pairs are kept once. These
+fixed pairs are the manifest's `pairs`. Besides them every usable view lists
+all its valid partners of the same image size (the manifest's version-2
+`views`, `scene_pairs_and_views`), so that training can draw a partner afresh
+each epoch.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 from preprocess.median_depth import median_depth
 from preprocess.runner import SceneResult
 from rmd_tf.config_flags import setting
-from rmd_tf.data.manifest import PairRecord
+from rmd_tf.data.manifest import PairRecord, ViewRecord
 from rmd_tf.poses import relative_pose
 
 
@@ -88,20 +92,55 @@ def pair_score(first: PairView, second: PairView, criteria: PairCriteria) -> flo
     return abs(ratio - criteria.target_baseline_ratio)
 
 
-def select_pairs(views: list[PairView], criteria: PairCriteria = PairCriteria()) -> list[tuple[int, int]]:
-    """Indices (i, j), i < j, of the chosen pairs of one scene (see the module docstring)."""
+def pair_scores(views: list[PairView], criteria: PairCriteria) -> list[list[float | None]]:
+    """`pair_score(views[i], views[j])` for every ordered pair i != j (None on the diagonal).
+
+    Both orders are scored, as `select_pairs` always did, so that its choice stays the same even
+    where rounding makes the two orders differ at a threshold.
+    """
+    return [[None if i == j else pair_score(view, other, criteria) for j, other in enumerate(views)]
+            for i, view in enumerate(views)]
+
+
+def select_pairs(
+    views: list[PairView],
+    criteria: PairCriteria = PairCriteria(),
+    scores: list[list[float | None]] | None = None,
+) -> list[tuple[int, int]]:
+    """Indices (i, j), i < j, of the chosen pairs of one scene (see the module docstring).
+
+    Args:
+        scores: `pair_scores(views, criteria)` when the caller has them already.
+    """
+    if scores is None:
+        scores = pair_scores(views, criteria)
     chosen = set()
-    for i, view in enumerate(views):
+    for i, row in enumerate(scores):
         best, best_score = None, np.inf
-        for j, other in enumerate(views):
-            if i == j:
-                continue
-            score = pair_score(view, other, criteria)
+        for j, score in enumerate(row):
             if score is not None and score < best_score:
                 best, best_score = j, score
         if best is not None:
             chosen.add((min(i, best), max(i, best)))
     return sorted(chosen)
+
+
+def partner_lists(scores: list[list[float | None]], sizes: list[tuple[int, int]]) -> list[list[int]]:
+    """Every view's candidate partners: the other views of the same size that meet the criterion.
+
+    A pair counts when it passes in both orders (the criterion is symmetric; this keeps the lists
+    symmetric even where rounding at a threshold is not), so j is a partner of i exactly when i is
+    one of j.
+
+    Args:
+        scores: `pair_scores` of the scene's views.
+        sizes: each view's (width, height); a manifest pair has one image size.
+    """
+    return [
+        [j for j, score in enumerate(row)
+         if score is not None and scores[j][i] is not None and sizes[i] == sizes[j]]
+        for i, row in enumerate(scores)
+    ]
 
 
 def scene_records(
@@ -121,10 +160,28 @@ def scene_records(
         medians: μ of each usable view, by name.
         image_prefix: folder of the images, relative to the manifest.
     """
+    return scene_pairs_and_views(scene, dataset, views, medians, image_prefix, criteria)[0]
+
+
+def scene_pairs_and_views(
+    scene: str,
+    dataset: str,
+    views: list,
+    medians: dict[str, float],
+    image_prefix: str,
+    criteria: PairCriteria,
+) -> tuple[list[PairRecord], list[ViewRecord]]:
+    """`scene_records` and the scene's manifest views (version 2), from one computation of the pair
+    scores.
+
+    The views are those with a μ, in the order of `views`, each with its candidate partners
+    (`partner_lists`) as positions in the returned list of views. Arguments as `scene_records`.
+    """
     usable = [view for view in views if view.name in medians]
     pair_views = [PairView(v.cam_from_world, medians[v.name], v.point_ids) for v in usable]
+    scores = pair_scores(pair_views, criteria)
     records = []
-    for i, j in select_pairs(pair_views, criteria):
+    for i, j in select_pairs(pair_views, criteria, scores):
         first, second = usable[i], usable[j]
         if (first.width, first.height) != (second.width, second.height):
             continue  # a record has one image size
@@ -145,7 +202,23 @@ def scene_records(
                 num_points2=len(second.depths),
             )
         )
-    return records
+    partners = partner_lists(scores, [(v.width, v.height) for v in usable])
+    view_records = [
+        ViewRecord(
+            scene=scene,
+            image=f"{image_prefix}/{view.name}",
+            K=view.K,
+            cam_from_world=view.cam_from_world,
+            median_depth=medians[view.name],
+            height=view.height,
+            width=view.width,
+            dataset=dataset,
+            partners=candidates,
+            num_points=len(view.depths),
+        )
+        for view, candidates in zip(usable, partners)
+    ]
+    return records, view_records
 
 
 def scene_result(
@@ -158,7 +231,7 @@ def scene_result(
     min_points: int,
     max_reprojection_error: float,
 ) -> tuple[SceneResult, dict[str, float]]:
-    """μ for every view, the dropped images with their reasons, and the scene's pairs.
+    """μ for every view, the dropped images with their reasons, the scene's pairs and its views.
 
     Args:
         names: the scene's images in order.
@@ -166,7 +239,8 @@ def scene_result(
             a view's optional `errors` (reprojection errors) filter its points.
 
     Returns:
-        The scene's result (failed when no pair is left) and μ of each usable view.
+        The scene's result (failed when no pair is left; its views, those with a μ and their
+        candidate partners, are kept either way) and μ of each usable view.
     """
     result = SceneResult(scene, num_images=len(names))
     medians = {}
@@ -183,7 +257,7 @@ def scene_result(
             medians[name] = mu.value
     result.num_used = len(medians)
     ordered = [views[name] for name in names if name in views]
-    result.pairs = scene_records(scene, dataset, ordered, medians, image_prefix, criteria)
+    result.pairs, result.views = scene_pairs_and_views(scene, dataset, ordered, medians, image_prefix, criteria)
     if not result.pairs:
         result.status = "failed"
         result.reason = f"no training pair ({result.num_used} of {len(names)} images have a μ)"

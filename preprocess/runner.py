@@ -4,7 +4,7 @@ Layout under the job's output folder (see WORKSPACE.md):
 
     scenes/<scene>/result.json   the scene's outcome, written last and atomically
     scenes/<scene>/...           whatever the job keeps of the scene (images, COLMAP model)
-    manifest.json                the pairs of every finished scene (paths relative to it)
+    manifest.json                the pairs and views of every finished scene (paths relative to it)
     report.json                  scenes and images processed, dropped and why, point counts
     links.json                   for a remote job: the links the manifest's paths go through
 
@@ -31,7 +31,7 @@ from pathlib import Path
 from absl import logging
 
 from preprocess import storage
-from rmd_tf.data.manifest import Manifest, PairRecord, manifest_text
+from rmd_tf.data.manifest import Manifest, PairRecord, ViewRecord, manifest_text
 from rmd_tf.errors import FormatError, RmdError
 from rmd_tf.fileio import write_text_atomic
 
@@ -57,6 +57,8 @@ class SceneResult:
         dropped: image name -> why it was dropped.
         num_points: image name -> sparse points μ came from.
         pairs: the scene's manifest records (image paths relative to the output folder).
+        views: the scene's manifest views with their candidate partners (version 2; empty for
+            stereo data), partners as positions among this result's views of the scene.
     """
 
     scene: str
@@ -67,21 +69,24 @@ class SceneResult:
     dropped: dict = dataclasses.field(default_factory=dict)
     num_points: dict = dataclasses.field(default_factory=dict)
     pairs: list = dataclasses.field(default_factory=list)
+    views: list = dataclasses.field(default_factory=list)
 
     def to_json(self) -> dict:
-        """The result as the JSON object of result.json; `pairs` as in a manifest.
+        """The result as the JSON object of result.json; `pairs` and `views` as in a manifest.
 
         Raises:
             InputError: when a record's matrix has the wrong shape.
         """
-        data = dataclasses.asdict(dataclasses.replace(self, pairs=[]))
-        where = f"scene {self.scene!r}: pairs"
-        data["pairs"] = [record.to_json(f"{where}[{i}]") for i, record in enumerate(self.pairs)]
+        data = dataclasses.asdict(dataclasses.replace(self, pairs=[], views=[]))
+        for name in ("pairs", "views"):
+            where = f"scene {self.scene!r}: {name}"
+            data[name] = [record.to_json(f"{where}[{i}]") for i, record in enumerate(getattr(self, name))]
         return data
 
     @classmethod
     def from_json(cls, data: dict, where: str = RESULT_FILE) -> SceneResult:
         """Reads a result written by `to_json`; each record goes through the manifest's parser.
+        A result written before views existed has no "views": it reads with none.
 
         Args:
             data: the decoded JSON object.
@@ -96,6 +101,10 @@ class SceneResult:
         if not isinstance(pairs, list):
             raise FormatError(f"{where}: field 'pairs' must be an array")
         data["pairs"] = [_record_from_json(item, f"{where}: pairs[{i}]") for i, item in enumerate(pairs)]
+        views = data.get("views", [])
+        if not isinstance(views, list):
+            raise FormatError(f"{where}: field 'views' must be an array")
+        data["views"] = [ViewRecord.from_json(item, f"{where}: views[{i}]") for i, item in enumerate(views)]
         return cls(**data)
 
 
@@ -189,7 +198,7 @@ def run_scenes(
         result = run_one(scene, scene_dir, process)
         write_result(result_path, result)
         (logging.warning if result.status == "failed" else logging.info)(
-            "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs)%s%s",
+            "[%d/%d] %s: %s in %.1f s (%d/%d images used, %d pairs, %d views)%s%s",
             number,
             len(scenes),
             scene,
@@ -198,6 +207,7 @@ def run_scenes(
             result.num_used,
             result.num_images,
             len(result.pairs),
+            len(result.views),
             f": {result.reason}" if result.reason else "",
             f" (traceback in {scene_dir / ERROR_LOG})" if (scene_dir / ERROR_LOG).is_file() else "",
         )
@@ -212,36 +222,61 @@ def exit_status(results: list[SceneResult]) -> int:
 
 
 def write_outputs(output_dir: str | os.PathLike, results: list[SceneResult], dataset: str) -> None:
-    """Writes manifest.json (finished scenes' pairs) and report.json, each atomically (a remote
-    object appears whole or not at all)."""
-    pairs = [record for result in results if result.status == "done" for record in result.pairs]
+    """Writes manifest.json (finished scenes' pairs and views) and report.json, each atomically (a
+    remote object appears whole or not at all)."""
+    done = [result for result in results if result.status == "done"]
+    pairs = [record for result in done for record in result.pairs]
+    views = manifest_views(done)
     manifest_path = storage.join(output_dir, MANIFEST_FILE)
     if pairs:
-        storage.write_text(manifest_path, manifest_text(Manifest(dataset, pairs)))
+        storage.write_text(manifest_path, manifest_text(Manifest(dataset, pairs, views=views)))
     report = {
         "dataset": dataset,
         "scenes": len(results),
-        "scenes_done": sum(r.status == "done" for r in results),
+        "scenes_done": len(done),
         "scenes_failed": {r.scene: r.reason for r in results if r.status != "done"},
         "images": sum(r.num_images for r in results),
         "images_used": sum(r.num_used for r in results),
         "pairs": len(pairs),
+        "views": len(views) if pairs else 0,
         "manifest": MANIFEST_FILE if pairs else None,
         "per_scene": [
-            {key: value for key, value in r.to_json().items() if key != "pairs"} | {"pairs": len(r.pairs)}
+            {key: value for key, value in r.to_json().items() if key not in ("pairs", "views")}
+            | {"pairs": len(r.pairs), "views": len(r.views)}
             for r in results
         ],
     }
     storage.write_text(storage.join(output_dir, REPORT_FILE), json.dumps(report, indent=1))
     logging.info(
-        "%d/%d scenes done, %d/%d images used, %d pairs -> %s",
+        "%d/%d scenes done, %d/%d images used, %d pairs, %d views -> %s",
         report["scenes_done"],
         report["scenes"],
         report["images_used"],
         report["images"],
         len(pairs),
+        report["views"],
         manifest_path if pairs else "no manifest (no pairs)",
     )
+
+
+def manifest_views(results: list[SceneResult]) -> list[ViewRecord]:
+    """The views of `results` in order, for one manifest.
+
+    A manifest's partners are positions among all the views of the scene in the file; a result's
+    are among its own. They are the same while no two results hold views of one scene (a job's
+    units are its scenes); should two do, the later one's partners are shifted past the earlier
+    one's views, so that they still name the same views.
+    """
+    views, count = [], {}
+    for result in results:
+        offsets = dict(count)
+        for view in result.views:
+            offset = offsets.get(view.scene, 0)
+            if offset:
+                view = dataclasses.replace(view, partners=[p + offset for p in view.partners])
+            views.append(view)
+            count[view.scene] = count.get(view.scene, 0) + 1
+    return views
 
 
 def link_root(output_dir: str | os.PathLike, target: str | os.PathLike, name: str) -> None:

@@ -7,7 +7,8 @@ Each sub-folder of images and each video under --input_dir is a scene. Frames
 are copied into <output_dir>/scenes/<scene>/images at the working size; COLMAP
 runs on the copies (or an existing model is imported with --import_model);
 each registered image gets μ, the median depth of the sparse points it sees;
-pairs are chosen per `preprocess.pairs`. See WORKSPACE.md for the outputs.
+pairs are chosen, and each view's candidate partners listed (the manifest's
+views), per `preprocess.pairs`. See WORKSPACE.md for the outputs.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def views_to_result(
     dataset: str,
     criteria: PairCriteria,
 ) -> SceneResult:
-    """The scene's μ, dropped images and pairs (`preprocess.pairs.scene_result`); writes views.json."""
+    """The scene's μ, dropped images, pairs and views (`preprocess.pairs.scene_result`); writes views.json."""
     result, medians = scene_result(
         scene, dataset, names, views, f"scenes/{scene}/{IMAGES_DIR}", criteria,
         FLAGS.min_points, FLAGS.max_reprojection_error,

@@ -90,6 +90,8 @@ def test_kitti_app_end_to_end(tmp_path, kitti_like_pairs):
     manifest = read_manifest(out / "manifest.json")
     assert validate_manifest(manifest) == []
     assert len(manifest.pairs) == 2
+    # Stereo pairs have no views to sample from: the manifest stays version 1.
+    assert manifest.views == [] and json.loads((out / "manifest.json").read_text())["version"] == 1
     for record, frame in zip(manifest.pairs, kitti_like_pairs):
         np.testing.assert_allclose(record.K1, frame.K, atol=1e-6)
         np.testing.assert_allclose(record.T_2_from_1[:3, 3], [-0.54, 0.0, 0.0], atol=1e-9)
@@ -121,9 +123,18 @@ def test_mannequin_app_end_to_end(tmp_path, poses):
     )
     assert result.returncode == 0, result.stderr[-2000:]
     manifest = read_manifest(out / "manifest.json")
-    assert validate_manifest(manifest) == []
+    assert validate_manifest(manifest) == []  # views included
     assert len(manifest.pairs) >= 3
     names = [f"{index * synthetic.MANNEQUIN_FRAME_INTERVAL_US}.png" for index in range(len(sequence.images))]
+    # Every frame with a μ is a view, with its released pose; each chosen pair is among the candidates.
+    assert {r.image1 for r in manifest.pairs} | {r.image2 for r in manifest.pairs} <= {v.image for v in manifest.views}
+    for index, view in enumerate(manifest.views):  # one clip: positions are indices
+        i = names.index(view.image.split("/")[-1])
+        np.testing.assert_allclose(view.cam_from_world, sequence.cam_from_world[i], atol=1e-6)
+        assert all(index in manifest.views[j].partners for j in view.partners)
+    position = {view.image: index for index, view in enumerate(manifest.views)}
+    for record in manifest.pairs:
+        assert position[record.image2] in manifest.views[position[record.image1]].partners
     for record in manifest.pairs:
         i = names.index(record.image1.split("/")[-1])
         j = names.index(record.image2.split("/")[-1])

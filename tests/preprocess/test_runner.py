@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from preprocess import runner
-from rmd_tf.data.manifest import PairRecord, read_manifest
+from rmd_tf.data.manifest import PairRecord, ViewRecord, read_manifest
 from rmd_tf.errors import FormatError
 
 
@@ -21,11 +21,18 @@ def pair(scene: str) -> PairRecord:
                       num_points1=np.int64(30))
 
 
-def run(output_dir, scenes, calls):
+def views(scene: str) -> list[ViewRecord]:
+    K = np.array([[20.0, 0.0, 7.5], [0.0, 20.0, 3.5], [0.0, 0.0, 1.0]])
+    return [ViewRecord(scene, f"{scene}/{i}.png", K, np.eye(4), 2.5 + 0.1 * i, 8, 16, "fake", [1 - i],
+                       num_points=np.int64(30) if i else None) for i in (0, 1)]
+
+
+def run(output_dir, scenes, calls, with_views=False):
     def process(scene, scene_dir):
         calls.append(scene)
         pairs = [pair(scene)]
-        return runner.SceneResult(scene, num_images=2, num_used=2, num_points={"0.png": 30}, pairs=pairs)
+        return runner.SceneResult(scene, num_images=2, num_used=2, num_points={"0.png": 30}, pairs=pairs,
+                                  views=views(scene) if with_views else [])
 
     return runner.run_scenes(output_dir, scenes, process, "fake")
 
@@ -40,6 +47,44 @@ def test_a_result_round_trips_and_its_records_are_those_of_the_manifest(tmp_path
     assert data["pairs"] == [pair("a").to_json()]  # no null for the absent point count
     assert runner.SceneResult.from_json(data) == results[0]
     assert read_manifest(tmp_path / runner.MANIFEST_FILE).pairs == [pair("a"), pair("b")]
+
+
+def test_a_result_with_views_round_trips_and_the_manifest_holds_them(tmp_path):
+    results = run(tmp_path, ["a", "b"], [], with_views=True)
+    data = json.loads(result_file(tmp_path, "a").read_text(encoding="utf-8"))
+    assert data["views"] == [view.to_json() for view in views("a")]
+    assert "num_points" not in data["views"][0]  # absent, not null
+    assert runner.SceneResult.from_json(data) == results[0]
+    manifest = read_manifest(tmp_path / runner.MANIFEST_FILE)
+    assert manifest.views == views("a") + views("b")
+    report = json.loads((tmp_path / runner.REPORT_FILE).read_text(encoding="utf-8"))
+    assert (report["pairs"], report["views"]) == (2, 4)
+    assert [(scene["pairs"], scene["views"]) for scene in report["per_scene"]] == [(1, 2), (1, 2)]
+
+
+def test_a_result_written_before_views_reads_with_none(tmp_path):
+    calls = []
+    run(tmp_path, ["a", "b"], calls)
+    path = result_file(tmp_path, "b")
+    data = json.loads(path.read_text(encoding="utf-8"))
+    assert data.pop("views") == []
+    path.write_text(json.dumps(data, indent=1), encoding="utf-8")
+    calls.clear()
+    results = run(tmp_path, ["a", "b"], calls)
+    assert calls == [] and results[1].views == [] and results[1].pairs == [pair("b")]
+    assert json.loads((tmp_path / runner.MANIFEST_FILE).read_text(encoding="utf-8"))["version"] == 1
+
+
+def test_a_bad_view_in_a_result_is_refused_with_the_manifest_parsers_message(tmp_path):
+    run(tmp_path, ["a"], [], with_views=True)
+    path = result_file(tmp_path, "a")
+    data = json.loads(path.read_text(encoding="utf-8"))
+    data["views"][1]["partners"] = [0, "1"]
+    expected = "r.json: views[1] (scene 'a'), field 'partners'[1]: expected an integer, got a string"
+    with pytest.raises(FormatError, match="^" + re.escape(expected) + "$"):
+        runner.SceneResult.from_json(data, "r.json")
+    with pytest.raises(FormatError, match=r"^r\.json: field 'views' must be an array$"):
+        runner.SceneResult.from_json({"scene": "a", "views": {"scene": "a"}}, "r.json")
 
 
 def test_a_result_written_by_the_earlier_runner_still_reads(tmp_path):

@@ -12,6 +12,7 @@ from preprocess import colmap
 from preprocess.pairs import camera_centre
 from rmd_tf import synthetic
 from rmd_tf.data.manifest import read_manifest
+from rmd_tf.data.manifest_validation import validate_manifest
 
 KINDS = ("indoor", "outdoor")
 FRAMES, HEIGHT, WIDTH = 12, 240, 320
@@ -67,6 +68,9 @@ def test_the_run_reports_every_scene(sfm_run):
     assert "blank" in report["scenes_failed"] and report["scenes_failed"]["blank"]
     manifest = read_manifest(root / "out" / "manifest.json")
     assert {record.scene for record in manifest.pairs} == set(KINDS)
+    assert {view.scene for view in manifest.views} == set(KINDS)  # version 2: views of the done scenes
+    assert validate_manifest(manifest) == []
+    assert report["views"] == len(manifest.views)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -129,6 +133,18 @@ def test_manifest_records_are_consistent_with_views(sfm_run):
         np.testing.assert_allclose(record.T_2_from_1, expected, atol=1e-9)
         assert record.median_depth1 == pytest.approx(first["median_depth"])
         assert (record.height, record.width) == (HEIGHT, WIDTH)
+    # Every image with a μ is a view, in views.json's order, with its K, pose and μ.
+    assert [view.image for view in manifest.views] == [
+        image for image, view in views.items() if view["median_depth"] is not None]
+    for view in manifest.views:
+        np.testing.assert_array_equal(view.cam_from_world, views[view.image]["cam_from_world"])
+        np.testing.assert_array_equal(view.K, views[view.image]["K"])
+        assert view.median_depth == views[view.image]["median_depth"]
+    chosen = {(record.image1, record.image2) for record in manifest.pairs}
+    for kind in KINDS:
+        scene = [view for view in manifest.views if view.scene == kind]
+        candidates = {(scene[i].image, scene[j].image) for i, view in enumerate(scene) for j in view.partners}
+        assert {pair for pair in chosen if pair[0].startswith(f"scenes/{kind}/")} <= candidates
 
 
 def test_importing_the_written_model_reproduces_the_manifest(sfm_run):
@@ -151,6 +167,7 @@ def test_importing_the_written_model_reproduces_the_manifest(sfm_run):
     original = read_manifest(root / "out" / "manifest.json")
     again = read_manifest(root / "imported" / "manifest.json")
     assert original.pairs == again.pairs
+    assert original.views == again.views
 
 
 def test_a_rerun_skips_finished_scenes(sfm_run):
