@@ -13,6 +13,15 @@ trained on), median-scaled as in the paper.
 Writes <workspace>/ablation.md (the table, shaped like the paper's Table 3, plus for each
 training set the per-image paired difference ST − w/o ST with ±2 standard errors) and
 ablation.json.
+
+`--views_per_sample=2,3` adds runs with 3 views of a scene per sample (each view reconstructed
+from the other two, `--multi_view_reduction`), same steps, seed and data, and a table of the
+paired differences V=3 − V=2 with the step-time ratio. The moving-camera manifests must then be
+version 2 (with views and candidate partners, what rmd-sfm writes now); stereo pairs stay
+2 views. For example:
+
+    python experiments/ablation.py --workspace=ablation_views --training_sets=indoor+outdoor \
+        --scale_transforms=st --views_per_sample=2,3
 """
 
 from __future__ import annotations
@@ -51,6 +60,9 @@ def define_flags() -> None:
     flags.DEFINE_integer("sequences", 3, "Sequences per range.")
     flags.DEFINE_integer("test_scenes", 12, "Held-out test scenes per range.")
     flags.DEFINE_list("training_sets", list(TRAINING_SETS), "Training sets to run.")
+    flags.DEFINE_list("scale_transforms", ["nost", "st"], "Runs without (nost) and with (st) the scale transform.")
+    flags.DEFINE_list("views_per_sample", ["2"], "Views of a scene per sample of the runs (2 = the paper; e.g. "
+                      "2,3 adds the V=3 runs and their table).")
 
 
 def range_manifests(manifests: dict[str, Path], kinds: tuple[str, ...]) -> list[Path]:
@@ -119,6 +131,12 @@ def main(argv) -> None:
     sets = [s for s in FLAGS.training_sets if s in TRAINING_SETS]
     if len(sets) != len(FLAGS.training_sets):
         raise app.UsageError(f"--training_sets: choose from {', '.join(TRAINING_SETS)}")
+    if not FLAGS.scale_transforms or set(FLAGS.scale_transforms) - {"st", "nost"}:
+        raise app.UsageError("--scale_transforms: choose from st, nost")
+    if not all(v.isdigit() and 2 <= int(v) <= 8 for v in FLAGS.views_per_sample) or not FLAGS.views_per_sample:
+        raise app.UsageError("--views_per_sample: whole numbers from 2 to 8")
+    if len(FLAGS.views_per_sample) > 1 and "2" not in FLAGS.views_per_sample:
+        raise app.UsageError("--views_per_sample: include 2, the runs the others are compared with")
     root = Path(FLAGS.workspace)
     size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, 10, FLAGS.test_scenes)
     write_stereo_rigs(root, size, FLAGS.seed)
@@ -128,27 +146,68 @@ def main(argv) -> None:
                                      max_steps=FLAGS.steps, max_minutes=0.0)
     results_path = root / "ablation.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    transforms = [{"nost": False, "st": True}[t] for t in FLAGS.scale_transforms]
+    views = sorted({int(v) for v in FLAGS.views_per_sample})
     for name in sets:
         training_manifests = range_manifests(manifests, TRAINING_SETS[name])
-        for st in (False, True):
-            key = f"{name}|{st}"
-            run_dir = root / "runs" / f"{name.replace('+', '_')}_{'st' if st else 'nost'}"
-            print(f"[ablation] {key}: training {FLAGS.steps} steps in {run_dir}", flush=True)
-            config = config_flags.override(training, scale_transform=st)
-            if train_model(run_dir, training_manifests, config).get("stopped"):
-                raise SystemExit(f"[ablation] {key}: training was stopped (SIGTERM); rerun the command to continue")
-            results[key] = evaluate_run(run_dir, benchmarks)
-            write_text_atomic(results_path, json.dumps(results, indent=1))
-            print(f"[ablation] {key}: " + ", ".join(
-                f"{kind} abs_rel {results[key][kind]['mean']['abs_rel']:.3f}" for kind in KINDS), flush=True)
+        for count in views:
+            for st in transforms:
+                key = run_key(name, st, count)
+                run_dir = root / "runs" / (f"{name.replace('+', '_')}_{'st' if st else 'nost'}"
+                                           + ("" if count == 2 else f"_v{count}"))
+                print(f"[ablation] {key}: training {FLAGS.steps} steps in {run_dir}", flush=True)
+                config = config_flags.override(training, scale_transform=st, views_per_sample=count)
+                trained = train_model(run_dir, training_manifests, config)
+                if trained.get("stopped"):
+                    raise SystemExit(f"[ablation] {key}: training was stopped (SIGTERM); rerun the command to continue")
+                results[key] = evaluate_run(run_dir, benchmarks)
+                if trained.get("steps_per_second"):  # of the steps after the first, checkpoints included
+                    results[key]["seconds_per_step"] = 1.0 / trained["steps_per_second"]
+                write_text_atomic(results_path, json.dumps(results, indent=1))
+                print(f"[ablation] {key}: " + ", ".join(
+                    f"{kind} abs_rel {results[key][kind]['mean']['abs_rel']:.3f}" for kind in KINDS), flush=True)
     command = "python experiments/ablation.py " + " ".join(
         f"--{f}={FLAGS[f].value if not isinstance(FLAGS[f].value, list) else ','.join(FLAGS[f].value)}"
         for f in ("workspace", "steps", "height", "width", "batch_size", "learning_rate", "stereo_pairs",
-                  "sequences", "test_scenes", "training_sets", "seed"))
+                  "sequences", "test_scenes", "training_sets", "scale_transforms", "views_per_sample", "seed"))
     text = (f"# Ablation in miniature\n\n`{command}`\n\n{FLAGS.test_scenes} held-out scenes per test set; "
-            "median-scaled metrics.\n\n" + table(results, sets))
+            "median-scaled metrics.\n\n")
+    if len(transforms) == 2 and 2 in views:
+        text += table(results, sets)
+    if len(views) > 1:
+        text += "\n" + views_table(results, sets, FLAGS.scale_transforms, views)
     write_text_atomic(root / "ablation.md", text)
     print(text)
+
+
+def run_key(name: str, st: bool, views: int) -> str:
+    """The run's key in ablation.json (2 views: the key of the runs from before --views_per_sample)."""
+    return f"{name}|{st}" + ("" if views == 2 else f"|V{views}")
+
+
+def views_table(results: dict, sets: list[str], transforms: list[str], views: list[int]) -> str:
+    """Held-out metrics per views-per-sample, the paired differences against V = 2 and the step times."""
+    lines = ["Views per sample: the same runs with V views of a scene per sample.", "",
+             "| Training set | ST | V | Test set | Abs Rel | RMS | Abs Rel − V2 (± 2 SE) | RMS − V2 (± 2 SE) "
+             "| s/step | step time / V2 |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name in sets:
+        for transform in transforms:
+            st = transform == "st"
+            base = results[run_key(name, st, 2)]
+            for count in views:
+                run = results[run_key(name, st, count)]
+                for kind in KINDS:
+                    means = [f"{run[kind]['mean'][m]:.3f}" for m, _ in METRICS_SHOWN]
+                    if count == 2:
+                        differences = ["", ""]
+                    else:
+                        differences = [f"{m:+.3f} ± {2 * se:.3f}"
+                                       for m, se in (paired(run[kind], base[kind], k) for k, _ in METRICS_SHOWN)]
+                    seconds, base_seconds = run.get("seconds_per_step"), base.get("seconds_per_step")
+                    ratio = f"{seconds / base_seconds:.2f}" if seconds and base_seconds else ""
+                    lines.append(f"| {name} | {transform} | {count} | {kind} | {' | '.join(means)} | "
+                                 f"{' | '.join(differences)} | {seconds or float('nan'):.2f} | {ratio} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -15,6 +15,8 @@ from rmd_tf.errors import InputError
 
 # Relative DepthNet's outputs: scales 1, 1/2, 1/4, 1/8.
 MAX_SCALES = 4
+# How `rmd_tf.losses.multi_view_loss` combines the sources of one target (the module docstring there).
+MULTI_VIEW_REDUCTIONS = ("min", "mean")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +41,7 @@ class LossTerm:
         return weight / scale if self.divided_by_scale else weight
 
 
-# The order of the sum in `rmd_tf.losses.total_loss` (eq. 8's order).
+# The order of the sum in `rmd_tf.losses.multi_view_loss` (and `total_loss`): eq. 8's order.
 TERMS = {term.name: term for term in (
     LossTerm("photometric", 0.15, "λ_ph, weight of the masked L1 photometric loss (paper: 0.15)."),
     LossTerm("ssim", 0.85, "λ_ssim, weight of the 1 - SSIM loss (paper: 0.85)."),
@@ -66,6 +68,12 @@ class LossConfig:
     scale_transform: bool = setting(
         True, "Real depth D = μ exp(D_rel); --noscale_transform is the paper's 'w/o ST' ablation."
     )
+    multi_view_reduction: str = setting(
+        "min", "How a target's sources combine when a sample has more than 2 views: min (per-pixel minimum of "
+               "the appearance error over the sources, Monodepth2's choice for occlusions) | mean (the mean of "
+               "each term over the sources); no effect with 2 views.",
+        choices=MULTI_VIEW_REDUCTIONS,
+    )
 
     def __post_init__(self) -> None:
         if set(self.weights) != set(TERMS):
@@ -73,3 +81,6 @@ class LossConfig:
                              f"got {sorted(self.weights)}")
         if self.num_scales < 1:
             raise InputError(f"num_scales must be >= 1, got {self.num_scales}")
+        if self.multi_view_reduction not in MULTI_VIEW_REDUCTIONS:
+            raise InputError(f"multi_view_reduction must be one of {MULTI_VIEW_REDUCTIONS}, "
+                             f"got {self.multi_view_reduction!r}")

@@ -4,12 +4,16 @@ Per scale s and view k (target k, source the other view):
 
     L = Σ_s Σ_k λ_ph L_ph + λ_ssim L_ssim + λ_gc L_gc + (λ_s / s) L_smooth
 
+`total_loss` is this for a pair; `multi_view_loss` extends it to V >= 2 views of one scene per
+sample (each view a target rebuilt from each of the other V - 1), and `total_loss` is its V = 2.
+
 Each term is declared once in the registry `TERMS` (`rmd_tf.loss_config`, free of TensorFlow so
 the flags can be defined without it): its name, its paper weight and the help of its
 `--<name>_weight` flag. Its function, from a `Reconstruction` (one view rebuilt from the other at
 one scale) to a per-sample value, is the entry of the same name in `TERM_FUNCTIONS` here.
-`total_loss` loops over the registry, so a new term is one function here and one entry in each
-of the two dicts (the README's "Adding a loss term").
+`multi_view_loss` loops over the registry, so a new term is one function here and one entry in each
+of the two dicts (the README's "Adding a loss term"); with several sources per target it is
+averaged over them.
 
 Choices the paper leaves open, decided here:
 
@@ -25,6 +29,17 @@ Choices the paper leaves open, decided here:
   flow into α would reward a larger photometric error with less smoothing.
 * Sobel filters are divided by 8, so a unit ramp has gradient 1 and the edge
   weight exp(-|∂I|) has the scale of the usual finite differences.
+* Several views (`multi_view_loss`): the sources of one target are combined by
+  `--multi_view_reduction`. "min" (default): per pixel, the valid source whose mask is 1 there
+  with the least appearance error e_j = λ_ph L_ph,j + λ_ssim (1 - SSIM_j) is selected
+  (Monodepth2's answer to occlusion and to leaving the view); L_ph and L_ssim are the masked
+  means of the selected maps, and α of the smoothness term comes from the selected L_ph, all
+  over the union of the sources' masks; L_gc and any other term are the mean over the valid
+  sources. "mean": every term is the mean over the valid sources. One source: both are exactly
+  the pair's terms.
+* Per sample, the total and each logged term are (2 / valid views) × Σ over the valid targets:
+  a pair gives the pair's value, and three views stay on its scale. A padding view (valid 0:
+  a stereo sample in a batch of three-view scenes) takes no part, as target or as source.
 """
 
 from __future__ import annotations
@@ -35,7 +50,8 @@ from typing import NamedTuple
 import tensorflow as tf
 
 from rmd_tf.loss_config import MAX_SCALES, TERMS, LossConfig, LossTerm  # noqa: F401  (re-exported)
-from rmd_tf.geometry import WarpResult, check_image, check_pose, inverse_pose, warp
+from rmd_tf.errors import InputError
+from rmd_tf.geometry import WarpResult, check_image, check_pose, check_shape, inverse_pose, warp
 from rmd_tf.model.scale import scale_transform
 
 SSIM_C1 = 0.01**2
@@ -77,12 +93,13 @@ class Reconstruction(NamedTuple):
 
 
 class LossOutput(NamedTuple):
-    """Result of `total_loss`.
+    """Result of `total_loss` and `multi_view_loss`.
 
     Attributes:
         total: weighted loss per sample [B].
         terms: unweighted terms per sample [B], keyed by the names of `TERMS`
-            (summed over scales and views) and "<term>/scale<s>" (summed over views).
+            (summed over scales and target views) and "<term>/scale<s>" (summed over target
+            views); with V views, × 2 / (valid views) like the total.
         outputs: tensors for summaries: "depth1" (real depth of view 1 at full
             resolution, scale 1), "reconstruction1" and "mask1".
     """
@@ -160,10 +177,14 @@ def photometric_map(target: tf.Tensor, reconstructed: tf.Tensor, mask: tf.Tensor
     return tf.reduce_mean(tf.abs(target - reconstructed), -1, keepdims=True) * mask
 
 
+def dissimilarity_map(target: tf.Tensor, reconstructed: tf.Tensor) -> tf.Tensor:
+    """1 - SSIM clipped to [0, 2] per pixel and channel [B, H, W, C] (eq. 4, unmasked)."""
+    return tf.clip_by_value(1.0 - ssim(target, reconstructed), 0.0, 2.0)
+
+
 def ssim_loss(target: tf.Tensor, reconstructed: tf.Tensor, mask: tf.Tensor) -> tf.Tensor:
     """Masked mean of 1 - SSIM per sample [B] (eq. 4)."""
-    dissimilarity = tf.clip_by_value(1.0 - ssim(target, reconstructed), 0.0, 2.0)
-    return masked_mean(dissimilarity, mask)
+    return masked_mean(dissimilarity_map(target, reconstructed), mask)
 
 
 def adaptive_weight(photometric: tf.Tensor, mask: tf.Tensor, c: float) -> tf.Tensor:
@@ -214,18 +235,23 @@ def geometric_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Ten
     return geometric_consistency_loss(warped.projected_depth, warped.sampled_depth, warped.mask)
 
 
-def smoothness_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Tensor:
+def adaptive_smoothness(
+    relative_depth: tf.Tensor, image: tf.Tensor, photometric: tf.Tensor, mask: tf.Tensor, scale: int,
+    config: LossConfig,
+) -> tf.Tensor:
     """Adaptive edge-aware smoothness per sample [B] (eq. 5-6), at the scale's own resolution.
 
-    D_rel at 1/s against the target image and α, both area-downsampled to 1/s.
+    D_rel at 1/s [B, H/s, W/s, 1] against the full-resolution `image` and α (from the L_ph map
+    `photometric` and its `mask`), both area-downsampled to 1/s.
     """
-    warped, scale = reconstruction.warped, reconstruction.scale
-    alpha = adaptive_weight(reconstruction.photometric, warped.mask, config.smoothness_c)
-    return smoothness_loss(
-        reconstruction.relative_depth,
-        _downsample(reconstruction.target.image, scale),
-        _downsample(alpha, scale),
-    )
+    alpha = adaptive_weight(photometric, mask, config.smoothness_c)
+    return smoothness_loss(relative_depth, _downsample(image, scale), _downsample(alpha, scale))
+
+
+def smoothness_term(reconstruction: Reconstruction, config: LossConfig) -> tf.Tensor:
+    """Adaptive edge-aware smoothness per sample [B] (eq. 5-6), α from this reconstruction's L_ph."""
+    return adaptive_smoothness(reconstruction.relative_depth, reconstruction.target.image,
+                               reconstruction.photometric, reconstruction.warped.mask, reconstruction.scale, config)
 
 
 # ----------------------------------------------------------------- registry
@@ -239,6 +265,90 @@ TERM_FUNCTIONS: dict[str, Callable[[Reconstruction, LossConfig], tf.Tensor]] = {
 }
 if set(TERM_FUNCTIONS) != set(TERMS):
     raise ImportError(f"rmd_tf.losses: TERM_FUNCTIONS {sorted(TERM_FUNCTIONS)} must match TERMS {sorted(TERMS)}")
+
+
+# ------------------------------------------------------- several sources
+class Selection(NamedTuple):
+    """Per pixel, the source with the least appearance error, for one target at one scale ("min").
+
+    Attributes:
+        target, scale, relative_depth: as in `Reconstruction`.
+        photometric: the selected source's L1 map L_ph, zero outside `mask` [B, H, W, 1].
+        dissimilarity: the selected source's clipped 1 - SSIM map, zero outside `mask` [B, H, W, 3].
+        mask: union of the valid sources' masks [B, H, W, 1].
+    """
+
+    target: View
+    scale: int
+    relative_depth: tf.Tensor
+    photometric: tf.Tensor
+    dissimilarity: tf.Tensor
+    mask: tf.Tensor
+
+
+def select_sources(reconstructions: list, source_valid: list, config: LossConfig) -> Selection:
+    """Picks, per pixel, the source j of least e_j = λ_ph L_ph,j + λ_ssim (1 - SSIM_j) (channel mean).
+
+    Only sources that are valid and whose mask is 1 at the pixel compete; ties keep the first.
+    The choice is a constant (no gradient flows through it). With one such source the maps are
+    exactly that source's, so the terms are too.
+
+    Args:
+        reconstructions: the target rebuilt from each of its sources, one scale.
+        source_valid: float [B] per source, 1 for a real view.
+        config: the weights λ_ph, λ_ssim of the appearance error.
+    """
+    weights = config.weights
+    best_error = photometric = dissimilarity = union = None
+    for reconstruction, valid in zip(reconstructions, source_valid):
+        warped = reconstruction.warped
+        candidate = dissimilarity_map(reconstruction.target.image, warped.image)
+        usable = (warped.mask > 0.0) & (valid[:, None, None, None] > 0.0)
+        error = (weights["photometric"] * reconstruction.photometric
+                 + weights["ssim"] * tf.reduce_mean(candidate, -1, keepdims=True))
+        error = tf.where(usable, error, tf.fill(tf.shape(error), float("inf")))
+        if best_error is None:
+            best_error, photometric, dissimilarity, union = error, reconstruction.photometric, candidate, usable
+            continue
+        better = error < best_error
+        best_error = tf.where(better, error, best_error)
+        photometric = tf.where(better, reconstruction.photometric, photometric)
+        dissimilarity = tf.where(better, candidate, dissimilarity)
+        union = union | usable
+    first = reconstructions[0]
+    return Selection(
+        target=first.target,
+        scale=first.scale,
+        relative_depth=first.relative_depth,
+        photometric=tf.where(union, photometric, tf.zeros_like(photometric)),
+        dissimilarity=tf.where(union, dissimilarity, tf.zeros_like(dissimilarity)),
+        mask=tf.cast(union, tf.float32),
+    )
+
+
+def _selected_photometric(selection: Selection, config: LossConfig) -> tf.Tensor:
+    """Masked mean of the selected L_ph over the union of the masks [B]."""
+    return masked_mean(selection.photometric, selection.mask)
+
+
+def _selected_ssim(selection: Selection, config: LossConfig) -> tf.Tensor:
+    """Masked mean of the selected 1 - SSIM over the union of the masks [B]."""
+    return masked_mean(selection.dissimilarity, selection.mask)
+
+
+def _selected_smoothness(selection: Selection, config: LossConfig) -> tf.Tensor:
+    """Adaptive smoothness [B] with α from the selected L_ph over the union of the masks."""
+    return adaptive_smoothness(selection.relative_depth, selection.target.image, selection.photometric,
+                               selection.mask, selection.scale, config)
+
+
+# The terms that the "min" reduction takes from the per-pixel selection; every other term of
+# `TERMS` (the geometric one, any new one) is the mean over the valid sources.
+MIN_TERM_FUNCTIONS: dict[str, Callable[[Selection, LossConfig], tf.Tensor]] = {
+    "photometric": _selected_photometric,
+    "ssim": _selected_ssim,
+    "smoothness": _selected_smoothness,
+}
 
 
 # ------------------------------------------------------------------- totals
@@ -272,6 +382,144 @@ def reconstruct(
     )
 
 
+def _check_views(images, relative_depths, Ks, T_from_first, median_depths, valid, config: LossConfig) -> int:
+    """Checks the per-view lists of `multi_view_loss`; returns V."""
+    lists = {"images": images, "relative_depths": relative_depths, "Ks": Ks, "T_from_first": T_from_first,
+             "median_depths": median_depths, **({} if valid is None else {"valid": valid})}
+    for name, value in lists.items():
+        if not isinstance(value, (list, tuple)):
+            raise InputError(f"multi_view_loss: {name} must be a list with one entry per view, "
+                             f"got {type(value).__name__}")
+    num_views = len(images)
+    if num_views < 2:
+        raise InputError(f"multi_view_loss needs at least 2 views, got {num_views} images")
+    for name in ("relative_depths", "Ks", "median_depths", "valid"):
+        if name in lists and len(lists[name]) != num_views:
+            raise InputError(f"multi_view_loss: {name} has {len(lists[name])} entries but images has "
+                             f"{num_views}: one per view")
+    if len(T_from_first) != num_views - 1:
+        raise InputError(f"multi_view_loss: T_from_first needs V - 1 = {num_views - 1} poses (T_k_from_1 for "
+                         f"k = 2..{num_views}), got {len(T_from_first)}")
+    for k, depths in enumerate(relative_depths, 1):
+        if len(depths) < config.num_scales:
+            raise InputError(f"multi_view_loss: relative_depths[{k - 1}] (view {k}) has {len(depths)} scales, "
+                             f"num_scales is {config.num_scales}")
+    return num_views
+
+
+def _pose(T_from_first: list, source: int, target: int) -> tf.Tensor:
+    """T_source_from_target from the poses T_k_from_1 (`T_from_first[k - 2]`), views 0-based here."""
+    if target == 0:
+        return T_from_first[source - 1]
+    if source == 0:
+        return inverse_pose(T_from_first[target - 1])
+    return T_from_first[source - 1] @ inverse_pose(T_from_first[target - 1])
+
+
+def _sum_over_valid(values: list, valid: list) -> tf.Tensor:
+    """Σ_j values_j over the views with valid_j = 1, per sample [B]; an invalid value never enters."""
+    return tf.add_n([tf.where(v > 0.0, value, tf.zeros_like(value)) for value, v in zip(values, valid)])
+
+
+def target_terms(
+    reconstructions: list, source_valid: list, config: LossConfig
+) -> dict[str, tf.Tensor]:
+    """Every term [B] of one target at one scale, its sources combined by `config.multi_view_reduction`.
+
+    Args:
+        reconstructions: the target rebuilt from each of its sources (`reconstruct`), one scale.
+        source_valid: float [B] per source, 1 for a real view, 0 for a padding view.
+        config: loss weights and options.
+    """
+    terms = {}
+    if config.multi_view_reduction == "min":
+        selection = select_sources(reconstructions, source_valid, config)
+        terms = {name: function(selection, config) for name, function in MIN_TERM_FUNCTIONS.items() if name in TERMS}
+    count = tf.add_n(source_valid)
+    for name in TERMS:
+        if name not in terms:
+            values = [TERM_FUNCTIONS[name](reconstruction, config) for reconstruction in reconstructions]
+            terms[name] = tf.math.divide_no_nan(_sum_over_valid(values, source_valid), count)
+    return {name: terms[name] for name in TERMS}
+
+
+def multi_view_loss(
+    images: list,
+    relative_depths: list,
+    Ks: list,
+    T_from_first: list,
+    median_depths: list,
+    valid: list | None = None,
+    config: LossConfig = LossConfig(),
+) -> LossOutput:
+    """The full multi-scale loss of V >= 2 views of one scene per sample: Σ over `TERMS`.
+
+    Every view is a target, reconstructed from each of the other V - 1 views; a target's sources
+    are combined by `config.multi_view_reduction` (the module docstring). Per sample and scale,
+    the total and every term are (2 / number of valid views) × Σ over the valid targets, so that
+    V = 2 gives exactly `total_loss` and V = 3 stays on its scale (logs remain comparable).
+
+    A padding view (valid 0) is still computed, so it must hold well-formed tensors (a copy of a
+    real view), but it has no effect: not as a target, not as a source, not on the count.
+
+    Args:
+        images: V un-jittered views [B, H, W, 3] in [0, 1]; view k is images[k - 1].
+        relative_depths: V lists of D_rel [B, H/s, W/s, 1], s = 1, 2, 4, 8 (the network's outputs).
+        Ks: V full-resolution intrinsics [B, 3, 3].
+        T_from_first: V - 1 poses [B, 4, 4], T_k_from_1 for k = 2..V (camera-1 points into camera k).
+        median_depths: V μ [B] (entries may be None without the scale transform).
+        valid: None (every view is real) or V float [B]: 1 for a real view, 0 for a padding view.
+        config: loss weights and options.
+
+    Returns:
+        The per-sample total, every term (per scale too) and tensors for summaries (target view 1
+        reconstructed from view 2, at scale 1).
+
+    Raises:
+        InputError: on lists of the wrong length, fewer than 2 views, too few scales, or a bad
+            tensor (named image<k>, T_<k>_from_1 as the batch keys are).
+    """
+    num_views = _check_views(images, relative_depths, Ks, T_from_first, median_depths, valid, config)
+    views = [
+        View(tf.cast(check_image(f"image{k}", image, 3), tf.float32), depths, median, K)
+        for k, (image, depths, median, K) in enumerate(zip(images, relative_depths, median_depths, Ks), 1)
+    ]
+    batch = tf.shape(views[0].image)[0]
+    if valid is None:
+        valid = [tf.ones([batch]) for _ in views]
+    else:
+        valid = [tf.cast(check_shape(f"valid[{k}]", v, 1), tf.float32) for k, v in enumerate(valid)]
+    poses = [tf.cast(check_pose(f"T_{k}_from_1", T), tf.float32) for k, T in enumerate(T_from_first, 2)]
+    T_source_from_target = {(j, k): _pose(poses, j, k) for k in range(num_views) for j in range(num_views) if j != k}
+    target_factor = tf.math.divide_no_nan(2.0, tf.add_n(valid))
+    terms = {name: tf.zeros([batch]) for name in TERMS}
+    total = tf.zeros([batch])
+    outputs = {}
+    for scale_index in range(config.num_scales):
+        scale = 2**scale_index
+        depths = [real_depth(view, scale_index, config) for view in views]
+        scale_terms = {name: tf.zeros([batch]) for name in TERMS}
+        for k in range(num_views):
+            sources = [j for j in range(num_views) if j != k]
+            reconstructions = [
+                reconstruct(views[k], views[j], (depths[k], depths[j]), T_source_from_target[j, k], scale_index)
+                for j in sources
+            ]
+            per_target = target_terms(reconstructions, [valid[j] for j in sources], config)
+            for name in TERMS:
+                scale_terms[name] += tf.where(valid[k] > 0.0, per_target[name], tf.zeros_like(per_target[name]))
+            if scale_index == 0 and k == 0:
+                warped = reconstructions[0].warped
+                outputs = {"depth1": depths[0], "reconstruction1": warped.image, "mask1": warped.mask}
+        scale_terms = {name: target_factor * value for name, value in scale_terms.items()}
+        weighted = [term.weight_at(config.weights[name], scale) * scale_terms[name] for name, term in TERMS.items()]
+        total += sum(weighted[1:], start=weighted[0])
+        for name in TERMS:
+            terms[name] += scale_terms[name]
+            terms[f"{name}/scale{scale}"] = scale_terms[name]
+    return LossOutput(total, terms, outputs)
+
+
 def total_loss(
     image1,
     image2,
@@ -286,6 +534,8 @@ def total_loss(
 ) -> LossOutput:
     """The full multi-scale loss of one batch of view pairs (paper eq. 8): Σ over `TERMS`.
 
+    `multi_view_loss` with V = 2: each view the target of the other, the two summed.
+
     Args:
         image1, image2: the un-jittered views [B, H, W, 3] in [0, 1].
         relative_depths1, relative_depths2: D_rel of each view, a list of
@@ -299,32 +549,5 @@ def total_loss(
     Returns:
         The per-sample total, every term (per scale too) and tensors for summaries.
     """
-    views = (
-        View(tf.cast(check_image("image1", image1, 3), tf.float32), relative_depths1, median_depth1, K1),
-        View(tf.cast(check_image("image2", image2, 3), tf.float32), relative_depths2, median_depth2, K2),
-    )
-    T_2_from_1 = tf.cast(check_pose("T_2_from_1", T_2_from_1), tf.float32)
-    T_source_from_target = (T_2_from_1, inverse_pose(T_2_from_1))  # target view 1, then view 2
-    batch = tf.shape(views[0].image)[0]
-    terms = {name: tf.zeros([batch]) for name in TERMS}
-    total = tf.zeros([batch])
-    outputs = {}
-    for scale_index in range(config.num_scales):
-        scale = 2**scale_index
-        depths = [real_depth(view, scale_index, config) for view in views]
-        scale_terms = {name: tf.zeros([batch]) for name in TERMS}
-        for k in (0, 1):
-            reconstruction = reconstruct(
-                views[k], views[1 - k], (depths[k], depths[1 - k]), T_source_from_target[k], scale_index
-            )
-            for name in TERMS:
-                scale_terms[name] += TERM_FUNCTIONS[name](reconstruction, config)
-            if scale_index == 0 and k == 0:
-                warped = reconstruction.warped
-                outputs = {"depth1": depths[0], "reconstruction1": warped.image, "mask1": warped.mask}
-        weighted = [term.weight_at(config.weights[name], scale) * scale_terms[name] for name, term in TERMS.items()]
-        total += sum(weighted[1:], start=weighted[0])
-        for name in TERMS:
-            terms[name] += scale_terms[name]
-            terms[f"{name}/scale{scale}"] = scale_terms[name]
-    return LossOutput(total, terms, outputs)
+    return multi_view_loss([image1, image2], [relative_depths1, relative_depths2], [K1, K2], [T_2_from_1],
+                           [median_depth1, median_depth2], config=config)

@@ -15,7 +15,7 @@ Randomness is stateless: the parameters of a pair follow from a seed alone.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import tensorflow as tf
@@ -119,10 +119,19 @@ def augment_geometry(
     Returns:
         (views [H, W, C] each, K1, K2, T_2_from_1) after the augmentation.
     """
+    views, (K1, K2), (T_2_from_1,) = augment_views(views, [K1, K2], [T_2_from_1], params)
+    return views, K1, K2, T_2_from_1
+
+
+def augment_views(
+    views: Mapping[str, tf.Tensor], Ks: Sequence[tf.Tensor], poses: Sequence[tf.Tensor], params: GeometryParams,
+) -> tuple[dict[str, tf.Tensor], list[tf.Tensor], list[tf.Tensor]]:
+    """`augment_geometry` for any number of views: every camera's K [3, 3] and every relative
+    pose [4, 4] between two of them (T_k_from_1) updated alike."""
     views = {name: tf.convert_to_tensor(view, tf.float32) for name, view in views.items()}
     height, width = _static_size(views)
-    K1, K2 = tf.convert_to_tensor(K1, tf.float32), tf.convert_to_tensor(K2, tf.float32)
-    T_2_from_1 = tf.convert_to_tensor(T_2_from_1, tf.float32)
+    Ks = [tf.convert_to_tensor(K, tf.float32) for K in Ks]
+    poses = [tf.convert_to_tensor(T, tf.float32) for T in poses]
     flip = tf.convert_to_tensor(params.flip, tf.bool)
 
     def flipped() -> dict[str, tf.Tensor]:
@@ -130,10 +139,9 @@ def augment_geometry(
 
     # tf.cond, not tf.where: a select broadcast over whole images costs ~4x a reverse.
     views = tf.cond(flip, flipped, lambda: dict(views))
-    K1 = tf.where(flip, flip_intrinsics(K1, width), K1)
-    K2 = tf.where(flip, flip_intrinsics(K2, width), K2)
+    Ks = [tf.where(flip, flip_intrinsics(K, width), K) for K in Ks]
     # Mirroring both cameras conjugates their relative pose by diag(-1, 1, 1).
-    T_2_from_1 = tf.where(flip, flip_pose(T_2_from_1), T_2_from_1)
+    poses = [tf.where(flip, flip_pose(T), T) for T in poses]
 
     scale = tf.convert_to_tensor(params.scale, tf.float32)
     scaled_height = tf.cast(tf.round(scale * height), tf.int32)
@@ -153,9 +161,8 @@ def augment_geometry(
         return out
 
     views = tf.cond(scaled, scale_and_crop, lambda: dict(views))
-    K1 = tf.where(scaled, crop_intrinsics(scale_intrinsics(K1, scale_x, scale_y), x0, y0), K1)
-    K2 = tf.where(scaled, crop_intrinsics(scale_intrinsics(K2, scale_x, scale_y), x0, y0), K2)
-    return views, K1, K2, T_2_from_1
+    Ks = [tf.where(scaled, crop_intrinsics(scale_intrinsics(K, scale_x, scale_y), x0, y0), K) for K in Ks]
+    return views, Ks, poses
 
 
 def resize_view(

@@ -12,6 +12,7 @@ from rmd_tf.config_flags import setting
 from rmd_tf.errors import InputError
 from rmd_tf.sizes import SIZE_MULTIPLE
 
+MAX_VIEWS_PER_SAMPLE = 8
 # tf.data.AUTOTUNE: the runtime chooses the parallelism.
 AUTOTUNE = -1
 # Checked when a size flag is parsed (`rmd_tf.config_flags`), and again in `__post_init__`.
@@ -69,6 +70,7 @@ class PipelineConfig:
         batch_size: pairs per batch; the last partial batch is dropped (static shapes).
         augment: apply `augmentation`; when False, network images equal the images.
         augmentation: probabilities and ranges (see `rmd_tf.data.augment`).
+        views_per_sample: views of one scene per sample (see its help; 2 = a pair).
         views_per_scene: when set, each epoch draws this many pairs from every scene (the paper
             uses 40 per Mannequin Challenge scene): without replacement from scenes that have
             at least that many, otherwise all of the scene's pairs plus draws with replacement.
@@ -89,6 +91,13 @@ class PipelineConfig:
     augment: bool = setting(True, "Flip, scale+crop and colour augmentation (paper's recipe).")
     augmentation: AugmentationConfig = AugmentationConfig()
     views_per_scene: int | None = None
+    views_per_sample: int = setting(
+        2, "Views of one scene per sample (paper: 2). With V > 2 each view is a target reconstructed from "
+           "the other V-1 (--multi_view_reduction); a manifest with views (version 2, drawn per "
+           "--views_per_scene) gives view 1 and V-1 of its candidate partners; a stereo pair stays 2 views "
+           "(the others are padding the loss leaves out).",
+        lower_bound=2, upper_bound=MAX_VIEWS_PER_SAMPLE,
+    )
     shuffle: bool = True
     seed: int = setting(0, "Seed of the weights' initialisation and the data pipeline.")
     repeat: bool = True
@@ -102,5 +111,7 @@ class PipelineConfig:
                 raise InputError(f"{name} must be a positive multiple of {SIZE_MULTIPLE}: {value}")
         if self.batch_size < 1:
             raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not 2 <= self.views_per_sample <= MAX_VIEWS_PER_SAMPLE:
+            raise InputError(f"views_per_sample must lie in [2, {MAX_VIEWS_PER_SAMPLE}], got {self.views_per_sample}")
         if self.views_per_scene is not None and self.views_per_scene < 1:
             raise InputError(f"views_per_scene must be None or >= 1, got {self.views_per_scene}")

@@ -22,6 +22,8 @@ Batch (every entry has a static shape, batch size B, training size H x W):
     dataset [B] int32: position of the record's manifest in the list given to `make_dataset`
     record [B] int32: index of the pair record (of view 1 for a version-2 manifest's drawn
                       views) in its manifest
+With --views_per_sample V > 2, also image3..V, network_image3..V, K3..V, median_depth3..V,
+T_3_from_1..T_V_from_1 and view_valid [B, V] (0 for a padding view).
 
 Throughput: `rmd-bench --parts=pipeline` (rmd_tf.bench).
 """
@@ -38,7 +40,7 @@ from absl import logging
 
 from rmd_tf.data.augment import (
     RNG_ALGORITHM,
-    augment_geometry,
+    augment_views,
     jitter_colour,
     resize_view,
     sample_augmentation,
@@ -58,6 +60,8 @@ PAIRS, VIEWS = "pairs", "views"
 #: how several manifests are mixed: by weight, or as the union of their epochs
 WEIGHTS, UNION = "weights", "union"
 MIXINGS = (WEIGHTS, UNION)
+#: [B, V] float32 batch entry with V > 2: 1 for a view of its own, 0 for padding
+VALID_VIEWS = "view_valid"
 _VIEW_FIELDS = ("image", "K", "pose", "median_depth", "height", "width", "scene", "record")
 
 
@@ -204,6 +208,13 @@ def load_checked_table(
         logging.warning("%s: skipping %s[%d] (scene %r): %s", manifest.path, section, index,
                         records[index].scene, found)
     kept = sorted(set(range(len(records))) - set(bad))
+    if use_views:
+        drawn = {manifest.views[i].scene for i in kept if manifest.views[i].partners}
+        left_out = sorted({pair.scene for pair in manifest.pairs} - drawn)
+        if left_out:
+            logging.warning("%s: %d scene(s) with pairs have no view with a partner (written before version 2, "
+                            "or their views were skipped) and are left out of the per-epoch view draws: %s",
+                            manifest.path, len(left_out), ", ".join(left_out[:5]) + (" ..." if len(left_out) > 5 else ""))
     return (view_table if use_views else pair_table)(manifest, kept=kept)
 
 
@@ -243,25 +254,58 @@ def epoch_indices(
 
 
 def epoch_pairs(epoch: tf.Tensor, table: ViewTable, views_per_scene: int | None, shuffle: bool,
-                seed: tf.Tensor) -> tf.Tensor:
-    """The (view1, view2) rows [M, 2] of `table` that make one epoch.
+                seed: tf.Tensor, views_per_sample: int = 2) -> tf.Tensor:
+    """The rows [M, V] of `table` (view 1, view 2, ...) that make one epoch, V = `views_per_sample`.
 
-    "pairs": the pair records of `epoch_indices` (every pair once, or k pairs per scene).
+    "pairs": the pair records of `epoch_indices` (every pair once, or k pairs per scene); with
+    V > 2 the views after the second repeat view 2 (padding: `VALID_VIEWS` marks them).
     "views": k views per scene (`epoch_indices` over the views that have a partner), each
-    paired with one of its candidate partners drawn uniformly, afresh every epoch.
+    with V - 1 of its candidate partners drawn uniformly (distinct while it has enough, then
+    with replacement), afresh every epoch.
     """
     if table.sampling == PAIRS:
         pairs = epoch_indices(epoch, table.group_scene, views_per_scene, shuffle, seed)
-        return tf.stack([2 * pairs, 2 * pairs + 1], axis=1)
+        return tf.stack([2 * pairs] + [2 * pairs + 1] * (views_per_sample - 1), axis=1)
     eligible = np.flatnonzero(table.partner_count > 0).astype(np.int32)
     _, scene = np.unique(table.group_scene[eligible], return_inverse=True)
     first = tf.gather(eligible, epoch_indices(epoch, scene.astype(np.int32), views_per_scene, shuffle, seed))
-    draw = tf.random.stateless_uniform(tf.shape(first), _fold_in(_fold_in(seed, epoch), _PARTNER_STREAM),
-                                       alg=RNG_ALGORITHM)
+    partner_seed = _fold_in(_fold_in(seed, epoch), _PARTNER_STREAM)
     count = tf.gather(table.partner_count, first)
-    slot = tf.minimum(tf.cast(draw * tf.cast(count, tf.float32), tf.int32), count - 1)
-    second = tf.gather(table.partners, tf.gather(table.partner_start, first) + slot)
-    return tf.stack([first, second], axis=1)
+    start = tf.gather(table.partner_start, first)
+    if views_per_sample == 2:
+        draw = tf.random.stateless_uniform(tf.shape(first), partner_seed, alg=RNG_ALGORITHM)
+        slot = tf.minimum(tf.cast(draw * tf.cast(count, tf.float32), tf.int32), count - 1)
+        return tf.stack([first, tf.gather(table.partners, start + slot)], axis=1)
+    slots = _distinct_slots(count, views_per_sample - 1, partner_seed)
+    return tf.concat([first[:, None], tf.gather(table.partners, start[:, None] + slots)], axis=1)
+
+
+def _distinct_slots(count: tf.Tensor, draws: int, seed: tf.Tensor) -> tf.Tensor:
+    """`draws` slots in [0, count) per element [M, draws]: distinct while count allows, the rest
+    drawn with replacement.
+
+    Draw m picks uniformly among the count - m slots not taken yet (the m-th smallest free slot
+    is found by stepping past the taken ones in increasing order).
+    """
+    u = tf.random.stateless_uniform(tf.stack([tf.shape(count)[0], draws]), seed, alg=RNG_ALGORITHM)
+    taken = []
+    for m in range(draws):
+        free = tf.maximum(count - m, 1)
+        pick = tf.minimum(tf.cast(u[:, m] * tf.cast(free, tf.float32), tf.int32), free - 1)
+        if m > 0:
+            for earlier in sorted_slots(taken):
+                pick = tf.where(pick >= earlier, pick + 1, pick)
+        # beyond the candidates: with replacement
+        pick = tf.where(count > m, pick, tf.minimum(tf.cast(u[:, m] * tf.cast(count, tf.float32), tf.int32),
+                                                    count - 1))
+        taken.append(pick)
+    return tf.stack(taken, axis=1)
+
+
+def sorted_slots(taken: list[tf.Tensor]) -> list[tf.Tensor]:
+    """The slots taken so far, per element in increasing order (a list of [M] tensors)."""
+    stacked = tf.sort(tf.stack(taken, axis=1), axis=1)
+    return [stacked[:, i] for i in range(len(taken))]
 
 
 def _draw_per_scene(
@@ -295,12 +339,12 @@ def _manifest_seed(config: PipelineConfig, dataset: int) -> tf.Tensor:
 
 def _index_stream(table: ViewTable, dataset: int, offset: int, views_per_scene: int | None,
                   config: PipelineConfig) -> tf.data.Dataset:
-    """[view1, view2] rows of the concatenated tables for one manifest, epoch after epoch."""
+    """[view1, view2, ...] rows of the concatenated tables for one manifest, epoch after epoch."""
     seed = _manifest_seed(config, dataset)
 
     def one_epoch(epoch: tf.Tensor) -> tf.data.Dataset:
-        return tf.data.Dataset.from_tensor_slices(epoch_pairs(epoch, table, views_per_scene, config.shuffle, seed)
-                                                  + offset)
+        rows = epoch_pairs(epoch, table, views_per_scene, config.shuffle, seed, config.views_per_sample)
+        return tf.data.Dataset.from_tensor_slices(rows + offset)
 
     return _epochs(config).flat_map(one_epoch)
 
@@ -311,8 +355,8 @@ def _union_stream(tables: list[ViewTable], offsets: np.ndarray, views_per_scene:
     union_seed = tf.constant([config.seed, _UNION_STREAM], tf.int64)
 
     def one_epoch(epoch: tf.Tensor) -> tf.data.Dataset:
-        parts = [epoch_pairs(epoch, table, views_per_scene[d], config.shuffle, _manifest_seed(config, d))
-                 + int(offsets[d]) for d, table in enumerate(tables)]
+        parts = [epoch_pairs(epoch, table, views_per_scene[d], config.shuffle, _manifest_seed(config, d),
+                             config.views_per_sample) + int(offsets[d]) for d, table in enumerate(tables)]
         rows = tf.concat(parts, axis=0)
         if config.shuffle:
             keys = tf.random.stateless_uniform([tf.shape(rows)[0]], _fold_in(union_seed, epoch), alg=RNG_ALGORITHM)
@@ -364,29 +408,35 @@ def _rigid_inverse(pose: tf.Tensor) -> tf.Tensor:
 
 
 def _make_loader(table: dict[str, tf.Tensor], config: PipelineConfig):
-    """The map function: (position, [view1, view2] rows) -> one augmented pair."""
-    size = (config.height, config.width)
+    """The map function: (position, [view1, view2, ...] rows) -> one augmented sample."""
+    size, count = (config.height, config.width), config.views_per_sample
 
     def load(position: tf.Tensor, element: tf.Tensor) -> dict[str, tf.Tensor]:
-        first = {name: tf.gather(values, element[0]) for name, values in table.items()}
-        second = {name: tf.gather(values, element[1]) for name, values in table.items()}
-        image1, K1 = load_view(first["image"], first["K"], first["height"], first["width"], size)
-        image2, K2 = load_view(second["image"], second["K"], second["height"], second["width"], size)
-        T = tf.linalg.matmul(second["pose"], _rigid_inverse(first["pose"]))
-        network1, network2 = image1, image2
+        rows = [{name: tf.gather(values, element[k]) for name, values in table.items()} for k in range(count)]
+        loaded = [load_view(r["image"], r["K"], r["height"], r["width"], size) for r in rows]
+        images, Ks = [image for image, _ in loaded], [K for _, K in loaded]
+        first_inverse = _rigid_inverse(rows[0]["pose"])
+        poses = [tf.linalg.matmul(r["pose"], first_inverse) for r in rows[1:]]  # T_k_from_1, k = 2..V
+        networks = images
         if config.augment:
             seed = augmentation_seed(config.seed, position)
             geometry, colour = sample_augmentation(seed, config.augmentation)
-            views, K1, K2, T = augment_geometry({"1": image1, "2": image2}, K1, K2, T, geometry)
-            image1, image2 = views["1"], views["2"]
-            network1, network2 = jitter_colour(image1, colour), jitter_colour(image2, colour)
-        return {
-            "image1": image1, "image2": image2,
-            "network_image1": network1, "network_image2": network2,
-            "K1": K1, "K2": K2, "T_2_from_1": T,
-            "median_depth1": first["median_depth"], "median_depth2": second["median_depth"],
-            "scene": first["scene"], "dataset": first["dataset"], "record": first["record"],
-        }
+            views, Ks, poses = augment_views({str(k): image for k, image in enumerate(images)}, Ks, poses, geometry)
+            images = [views[str(k)] for k in range(count)]
+            networks = [jitter_colour(image, colour) for image in images]
+        sample = {"scene": rows[0]["scene"], "dataset": rows[0]["dataset"], "record": rows[0]["record"]}
+        for k in range(count):
+            n = k + 1
+            sample.update({f"image{n}": images[k], f"network_image{n}": networks[k], f"K{n}": Ks[k],
+                           f"median_depth{n}": rows[k]["median_depth"]})
+            if k:
+                sample[f"T_{n}_from_1"] = poses[k - 1]
+        if count > 2:
+            # A view that repeats an earlier one (a stereo pair's padding, a partner drawn twice)
+            # is no view of its own: the loss leaves it out.
+            sample[VALID_VIEWS] = tf.stack([tf.constant(1.0)] + [
+                tf.cast(tf.reduce_all(tf.not_equal(element[k], element[:k])), tf.float32) for k in range(1, count)])
+        return sample
 
     return load
 

@@ -24,6 +24,7 @@ import numpy as np
 import tensorflow as tf
 
 from rmd_tf.model.depth_net import batch_norm_layers
+from rmd_tf.train.step import view_count
 
 
 class BatchNormRecalibrator:
@@ -34,7 +35,8 @@ class BatchNormRecalibrator:
         self.model, self.layers = model, batch_norm_layers(model)
 
         def forward(batch):
-            model(tf.concat([batch["image1"], batch["image2"]], axis=0), training=True)
+            # Every view of the sample, un-jittered, as training runs them (`step.network_input`).
+            model(tf.concat([batch[f"image{n}"] for n in range(1, view_count(batch) + 1)], axis=0), training=True)
 
         self.step = tf.function(lambda batch: strategy.run(forward, args=(batch,)), autograph=False)
 

@@ -1,4 +1,4 @@
-"""One training step: both views through the shared network, the loss, the Adam update.
+"""One training step: every view through the shared network, the loss, the Adam update.
 
 A batch is a dict of tensors:
 
@@ -7,6 +7,9 @@ A batch is a dict of tensors:
     K1, K2                  [B, 3, 3]
     T_2_from_1              [B, 4, 4]
     median_depth1/2         [B] (μ of each view)
+
+With V > 2 views per sample (`--views_per_sample`) also image3..V, network_image3..V, K3..V,
+T_3_from_1..T_V_from_1, median_depth3..V and view_valid [B, V] (0 for a padding view).
 """
 
 from __future__ import annotations
@@ -14,36 +17,51 @@ from __future__ import annotations
 import keras
 import tensorflow as tf
 
-from rmd_tf.losses import LossConfig, LossOutput, total_loss
+from rmd_tf.losses import LossConfig, LossOutput, multi_view_loss, total_loss
 
 REQUIRED_KEYS = ("image1", "image2", "K1", "K2", "T_2_from_1", "median_depth1", "median_depth2")
+VALID_VIEWS = "view_valid"  # rmd_tf.data.pipeline.VALID_VIEWS
+
+
+def view_count(batch: dict) -> int:
+    """V: the views per sample of a batch (image1, image2, ... present)."""
+    count = 2
+    while f"image{count + 1}" in batch:
+        count += 1
+    return count
+
+
+def view_keys(batch: dict) -> list[str]:
+    """The per-view and pose keys a batch of its V views needs."""
+    extra = []
+    for n in range(3, view_count(batch) + 1):
+        extra += [f"image{n}", f"K{n}", f"T_{n}_from_1", f"median_depth{n}"]
+    return list(REQUIRED_KEYS) + extra + ([VALID_VIEWS] if extra else [])
 
 
 def check_batch(batch: dict) -> None:
     """Raises KeyError naming every missing batch key."""
-    missing = [key for key in REQUIRED_KEYS if key not in batch]
+    missing = [key for key in view_keys(batch) if key not in batch]
     if missing:
-        raise KeyError(f"batch is missing {missing}; a batch needs {list(REQUIRED_KEYS)}")
+        raise KeyError(f"batch is missing {missing}; a batch needs {view_keys(batch)}")
 
 
 def network_input(batch: dict) -> tf.Tensor:
-    """Both views as one network batch [2B, H, W, 3]: view 1, then view 2 (jittered when given).
+    """Every view as one network batch [V·B, H, W, 3]: view 1, then view 2, ... (jittered when given).
 
-    One call for both views shares the weights and the batch-norm batch.
+    One call for all views shares the weights and the batch-norm batch.
     """
-    first = batch.get("network_image1", batch["image1"])
-    second = batch.get("network_image2", batch["image2"])
-    return tf.concat([first, second], 0)
+    return tf.concat([batch.get(f"network_image{n}", batch[f"image{n}"]) for n in range(1, view_count(batch) + 1)], 0)
 
 
-def split_views(outputs, batch: dict) -> tuple[list, list]:
-    """The network's outputs for `network_input(batch)`, split into view 1's and view 2's.
+def split_views(outputs, batch: dict) -> list[list]:
+    """The network's outputs for `network_input(batch)`, split per view.
 
     Returns:
-        Two lists of relative depths [B, H/s, W/s, 1], s = 1, 2, 4, 8: view 1, view 2.
+        V lists (view 1, view 2, ...) of relative depths [B, H/s, W/s, 1], s = 1, 2, 4, 8.
     """
     size = tf.shape(batch["image1"])[0]
-    return [o[:size] for o in outputs], [o[size:] for o in outputs]
+    return [[o[k * size:(k + 1) * size] for o in outputs] for k in range(view_count(batch))]
 
 
 def loss_from_outputs(batch: dict, outputs, config: LossConfig) -> LossOutput:
@@ -51,21 +69,30 @@ def loss_from_outputs(batch: dict, outputs, config: LossConfig) -> LossOutput:
 
     Args:
         batch: a batch (the module docstring).
-        outputs: D_rel of both views per scale, [2B, H/s, W/s, 1] for s = 1, 2, 4, 8.
+        outputs: D_rel of every view per scale, [V·B, H/s, W/s, 1] for s = 1, 2, 4, 8.
         config: loss weights and options.
     """
-    relative1, relative2 = split_views(outputs, batch)
-    return total_loss(
-        batch["image1"],
-        batch["image2"],
-        relative1,
-        relative2,
-        batch["K1"],
-        batch["K2"],
-        batch["T_2_from_1"],
-        batch["median_depth1"],
-        batch["median_depth2"],
-        config,
+    relative = split_views(outputs, batch)
+    count = len(relative)
+    if count == 2:
+        return total_loss(
+            batch["image1"],
+            batch["image2"],
+            relative[0],
+            relative[1],
+            batch["K1"],
+            batch["K2"],
+            batch["T_2_from_1"],
+            batch["median_depth1"],
+            batch["median_depth2"],
+            config,
+        )
+    views = range(1, count + 1)
+    valid = tf.unstack(tf.cast(batch[VALID_VIEWS], tf.float32), num=count, axis=1)
+    return multi_view_loss(
+        [batch[f"image{n}"] for n in views], relative, [batch[f"K{n}"] for n in views],
+        [batch[f"T_{n}_from_1"] for n in views if n > 1], [batch[f"median_depth{n}"] for n in views],
+        valid=valid, config=config,
     )
 
 
@@ -80,8 +107,9 @@ def batch_is_valid(batch: dict) -> tf.Tensor:
     A bad value that slipped past the validator (a zero μ, a corrupted pose) need not make the
     loss non-finite (the warp clamps depths), so the step checks its inputs as well.
     """
-    checks = [tf.reduce_all(tf.math.is_finite(tf.cast(batch[key], tf.float32))) for key in REQUIRED_KEYS]
-    checks += [tf.reduce_all(batch[key] > 0) for key in ("median_depth1", "median_depth2")]
+    keys = view_keys(batch)
+    checks = [tf.reduce_all(tf.math.is_finite(tf.cast(batch[key], tf.float32))) for key in keys]
+    checks += [tf.reduce_all(batch[key] > 0) for key in keys if key.startswith("median_depth")]
     return tf.reduce_all(tf.stack(checks))
 
 

@@ -215,7 +215,7 @@ class Trainer:
     def _images(self, batch) -> None:
         local = self.strategy.experimental_local_results(batch)[0]
         outputs = self.model(network_input(local), training=False)
-        relative, _ = split_views(outputs, local)
+        relative = split_views(outputs, local)[0]
         result = loss_from_outputs(local, outputs, self.config.loss)
         with self.writer.as_default(step=self.step):
             tf.summary.image("input", local["image1"], max_outputs=2)
@@ -226,7 +226,8 @@ class Trainer:
 
     # ------------------------------------------------------------------- loop
     def run(self) -> dict:
-        """Trains to max_steps (or until SIGTERM or SIGINT); returns the final step and last losses.
+        """Trains to max_steps (or until SIGTERM or SIGINT); returns the final step, the last losses
+        and the rate of this process's steps after the first.
 
         Nothing is written before `_build` has checked everything that can refuse the run.
         """
@@ -299,7 +300,7 @@ class Trainer:
 
     def _loop(self) -> dict:
         run, max_minutes = self.config.run, self.config.schedule.max_minutes
-        consecutive_bad, logs = 0, {}
+        consecutive_bad, logs, rate = 0, {}, None
         start = time.monotonic()
         last_log, step_rate = start, StepRate()
         iterator = iter(self.dataset)
@@ -350,5 +351,7 @@ class Trainer:
             "time_limit_reached": self.time_limit_reached,
             "checkpoint": saved,
             "nonfinite_steps": int(self.nonfinite_steps.numpy()),
+            # this process's steps after its first (`StepRate`), checkpoints included; None for one step
+            "steps_per_second": rate,
             **{k: float(v) for k, v in logs.items() if k != "finite"},
         }

@@ -161,3 +161,38 @@ def test_mixing_is_checked(tmp_path):
         pl.make_dataset([path, path], [1.0, 1.0], config(), mixing="union")
     with pytest.raises(InputError, match="mixing must be one of weights, union"):
         pl.make_dataset([path], config=config(), mixing="natural")
+
+
+# ------------------------------------------------------------ V views per sample
+def drawn_rows(batch: dict, count: int) -> list[tuple[int, ...]]:
+    return [tuple(int(round(batch[f"median_depth{n}"][i] - 1)) for n in range(1, count + 1))
+            for i in range(len(batch["median_depth1"]))]
+
+
+def test_three_views_are_view_1_and_two_distinct_candidates_with_their_poses(tmp_path):
+    path, views = views_manifest(tmp_path)
+    batch = served(pl.make_dataset([path], config=config(views_per_scene=4, views_per_sample=3)), 6)
+    first_of_scene = {"a": 0, "b": 5, "c": 7}
+    for row, valid, T2, T3 in zip(drawn_rows(batch, 3), batch["view_valid"], batch["T_2_from_1"], batch["T_3_from_1"]):
+        first, *others = row
+        start = first_of_scene[views[first].scene]
+        assert all(other - start in views[first].partners for other in others)
+        if len(views[first].partners) >= 2:
+            assert others[0] != others[1] and list(valid) == [1.0, 1.0, 1.0]
+        else:  # one candidate: drawn twice, the repeat is padding
+            assert others[0] == others[1] and list(valid) == [1.0, 1.0, 0.0]
+        for other, T in zip(others, (T2, T3)):
+            np.testing.assert_allclose(T, relative_pose(views[other].cam_from_world, views[first].cam_from_world),
+                                       atol=1e-6)
+    assert batch["image3"].shape == (24, HEIGHT, WIDTH, 3) and batch["K3"].shape == (24, 3, 3)
+
+
+def test_a_stereo_pair_among_three_views_keeps_two_and_pads_the_third(tmp_path):
+    path, _ = views_manifest(tmp_path)
+    batch = served(pl.make_dataset([path], config=config(views_per_sample=3)), 1)  # the fixed pairs
+    assert batch["view_valid"].tolist() == [[1.0, 1.0, 0.0]] * 4
+    np.testing.assert_array_equal(batch["T_3_from_1"], batch["T_2_from_1"])
+    np.testing.assert_array_equal(batch["image3"], batch["image2"])
+    two = served(pl.make_dataset([path], config=config()), 1)
+    assert "view_valid" not in two and "image3" not in two  # V = 2: the batch of before
+    np.testing.assert_array_equal(two["image2"], batch["image2"])

@@ -46,9 +46,11 @@ RMD_TRAIN_FLAGS = {
     "smoothness_c": ("float", 5.0),
     "num_scales": ("int", 4),
     "scale_transform": ("bool", True),
+    "multi_view_reduction": ("enum", "min"),  # added with the loss of V views per sample
     "augment": ("bool", True),
     "views_per_scene": ("int", 40),
     "views_per_scene_datasets": ("list", ["mannequin", "sfm"]),
+    "views_per_sample": ("int", 2),  # added with V views per sample (2: the paper)
     "encoder_weights": ("string", "imagenet"),
     "precision": ("enum", "auto"),
     "jit_compile": ("bool", False),
