@@ -66,13 +66,16 @@ def define_flags() -> None:
 
 
 def range_manifests(manifests: dict[str, Path], kinds: tuple[str, ...]) -> list[Path]:
-    """Per-capture manifests restricted to `kinds` (written beside the originals, so paths stay valid)."""
+    """Per-capture manifests restricted to `kinds`, pairs and (version 2) views, written beside the
+    originals so that paths stay valid."""
     out = []
     for path in manifests.values():
         manifest = read_manifest(path)
         records = [r for r in manifest.pairs if any(kind_of(r.image1) == k for k in kinds)]
+        # Whole scenes are kept or dropped, so the views' partner positions (per scene) stay valid.
+        views = [v for v in manifest.views if any(kind_of(v.image) == k for k in kinds)]
         subset = path.with_name(f"manifest_{'_'.join(kinds)}.json")
-        write_manifest(subset, Manifest(manifest.dataset, records))
+        write_manifest(subset, Manifest(manifest.dataset, records, views=views))
         out.append(subset)
     return out
 

@@ -38,7 +38,15 @@ from absl import app, flags, logging
 
 from rmd_tf import config_flags
 from rmd_tf.demo import figures
-from rmd_tf.demo.main import CURVE_TITLES, DEMO_TRAINING, test_benchmarks, train_model, untrained_module
+from rmd_tf.demo.main import (
+    CURVE_TITLES,
+    DEMO_TRAINING,
+    data_size,
+    define_data_flags,
+    test_benchmarks,
+    train_model,
+    untrained_module,
+)
 from rmd_tf.demo.workspace import DataSize, preprocess, write_stereo_rigs, write_videos
 from rmd_tf.evaluation import curve
 from rmd_tf.fileio import write_text_atomic
@@ -61,12 +69,7 @@ def define_flags() -> None:
     flags.DEFINE_list("runs", list(RUNS), f"Runs to train and evaluate: {', '.join(RUNS)}.")
     config_flags.define_flags(config_flags.override(DEMO_TRAINING, height=128, width=256, batch_size=2),
                               only=TRAINING_FLAGS)
-    flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per range.", lower_bound=1)
-    flags.DEFINE_integer("sequences", 3, "Sequences per range.", lower_bound=1)
-    flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.", lower_bound=2)
-    flags.DEFINE_integer("test_scenes", 12, "Held-out test scenes per range.", lower_bound=1)
-    flags.DEFINE_integer("render_height", 192, "Height of the rendered raw images.", lower_bound=32)
-    flags.DEFINE_integer("render_width", 384, "Width of the rendered raw images.", lower_bound=32)
+    define_data_flags(DataSize(test_scenes=12, height=192, width=384))
     flags.DEFINE_boolean("parallel", True, "Train the runs at the same time, each in its own process with an "
                          "equal share of the cores (else one after the other in this process).")
     flags.DEFINE_boolean("evaluate_only", False, "Train nothing: evaluate the checkpoints there are and "
@@ -91,8 +94,7 @@ def run_dir(root: Path, name: str) -> Path:
 
 def prepare(root: Path) -> dict:
     """The demo's data at this experiment's size, preprocessed; returns the held-out benchmarks."""
-    size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
-                    FLAGS.render_height, FLAGS.render_width)
+    size = data_size()
     write_stereo_rigs(root, size, FLAGS.seed)
     manifests = preprocess(root, write_videos(root, size, FLAGS.seed))
     assert [manifests["stereo"], manifests["video"]] == training_manifests(root)

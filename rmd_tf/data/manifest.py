@@ -129,19 +129,7 @@ class PairRecord:
         Raises:
             InputError: when a matrix has the wrong shape.
         """
-        data = {}
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if isinstance(value, np.ndarray):
-                size = _MATRIX_SIZES[field.name]
-                if value.shape != (size, size):
-                    raise InputError(f"{where}.{field.name} must be {size}x{size}, got {value.shape}")
-                value = value.tolist()
-            elif isinstance(value, (np.integer, np.floating)):
-                value = value.item()
-            if value is not None or field.name not in _OPTIONAL_FIELDS:
-                data[field.name] = value
-        return data
+        return _to_json(self, _MATRIX_SIZES, _OPTIONAL_FIELDS, where)
 
     @classmethod
     def from_json(cls, item: object, where: str) -> PairRecord:
@@ -203,19 +191,7 @@ class ViewRecord:
 
     def to_json(self, where: str = "ViewRecord") -> dict:
         """The view as its JSON object (raises InputError for a matrix of the wrong shape)."""
-        data = {}
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if isinstance(value, np.ndarray):
-                size = _VIEW_MATRIX_SIZES[field.name]
-                if value.shape != (size, size):
-                    raise InputError(f"{where}.{field.name} must be {size}x{size}, got {value.shape}")
-                value = value.tolist()
-            elif isinstance(value, (np.integer, np.floating)):
-                value = value.item()
-            if value is not None or field.name not in _VIEW_OPTIONAL_FIELDS:
-                data[field.name] = value
-        return data
+        return _to_json(self, _VIEW_MATRIX_SIZES, _VIEW_OPTIONAL_FIELDS, where)
 
     @classmethod
     def from_json(cls, item: object, where: str) -> ViewRecord:
@@ -255,6 +231,25 @@ class Manifest:
     def root(self) -> Path | None:
         """The directory the image paths are relative to, when known."""
         return None if self.path is None else self.path.parent
+
+
+def _to_json(record: PairRecord | ViewRecord, matrix_sizes: dict[str, int], optional: Sequence[str],
+             where: str) -> dict:
+    """A record's JSON object: matrices (of `matrix_sizes`) as nested lists, numpy scalars as
+    Python numbers, absent `optional` fields left out (InputError for a matrix of the wrong shape)."""
+    data = {}
+    for field in dataclasses.fields(record):
+        value = getattr(record, field.name)
+        if isinstance(value, np.ndarray):
+            size = matrix_sizes[field.name]
+            if value.shape != (size, size):
+                raise InputError(f"{where}.{field.name} must be {size}x{size}, got {value.shape}")
+            value = value.tolist()
+        elif isinstance(value, (np.integer, np.floating)):
+            value = value.item()
+        if value is not None or field.name not in optional:
+            data[field.name] = value
+    return data
 
 
 def _same(a: object, b: object) -> bool:

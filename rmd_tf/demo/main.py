@@ -97,13 +97,25 @@ def define_flags() -> None:
     flags.DEFINE_float("minutes", DEMO_TRAINING.schedule.max_minutes,
                        "Training time limit in minutes (0: until --max_steps).", lower_bound=0.0)
     config_flags.define_flags(DEMO_TRAINING, only=TRAINING_FLAGS, notes=TRAINING_NOTES)
-    flags.DEFINE_integer("stereo_pairs", 24, "Stereo pairs per depth range.", lower_bound=1)
-    flags.DEFINE_integer("sequences", 3, "Moving-camera sequences per depth range.", lower_bound=1)
-    flags.DEFINE_integer("sequence_frames", 10, "Frames per sequence.", lower_bound=2)
-    flags.DEFINE_integer("test_scenes", 6, "Held-out test scenes per depth range.", lower_bound=1)
-    flags.DEFINE_integer("render_height", 192, "Height of the rendered raw images (preprocessing works on them).", lower_bound=32)
-    flags.DEFINE_integer("render_width", 256, "Width of the rendered raw images.", lower_bound=32)
+    define_data_flags(DataSize())
     flags.DEFINE_integer("examples", 2, "Test images per range in figures/examples.png.", lower_bound=0)
+
+
+def define_data_flags(size: DataSize) -> None:
+    """The flags of how much synthetic data is rendered, with `size`'s values as defaults."""
+    flags.DEFINE_integer("stereo_pairs", size.stereo_pairs, "Stereo pairs per depth range.", lower_bound=1)
+    flags.DEFINE_integer("sequences", size.sequences, "Moving-camera sequences per depth range.", lower_bound=1)
+    flags.DEFINE_integer("sequence_frames", size.sequence_frames, "Frames per sequence.", lower_bound=2)
+    flags.DEFINE_integer("test_scenes", size.test_scenes, "Held-out test scenes per depth range.", lower_bound=1)
+    flags.DEFINE_integer("render_height", size.height, "Height of the rendered raw images (preprocessing works "
+                         "on them).", lower_bound=32)
+    flags.DEFINE_integer("render_width", size.width, "Width of the rendered raw images.", lower_bound=32)
+
+
+def data_size() -> DataSize:
+    """The `DataSize` of the parsed `define_data_flags` flags."""
+    return DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
+                    FLAGS.render_height, FLAGS.render_width)
 
 
 def training_config() -> TrainConfig:
@@ -324,8 +336,7 @@ def main(argv) -> int:
 
 def run_demo(config: TrainConfig) -> int:
     """The demo's stages (module docstring), each skipped when a previous run finished it."""
-    size = DataSize(FLAGS.stereo_pairs, FLAGS.sequences, FLAGS.sequence_frames, FLAGS.test_scenes,
-                    FLAGS.render_height, FLAGS.render_width)
+    size = data_size()
     root = Path(FLAGS.workspace)
     root.mkdir(parents=True, exist_ok=True)
     timings, clock = {}, time.monotonic()
