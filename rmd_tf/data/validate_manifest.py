@@ -40,7 +40,8 @@ def check_file(path: str | os.PathLike, check_images: bool = True, decode: bool 
     problems = validate_manifest(manifest, check_images=check_images, decode=decode)
     for problem in problems:
         print(problem)
-    print(f"{manifest.path}: {len(manifest.pairs)} pair(s), {len(problems)} problem(s)")
+    views = f", {len(manifest.views)} view(s)" if manifest.views else ""
+    print(f"{manifest.path}: {len(manifest.pairs)} pair(s){views}, {len(problems)} problem(s)")
     return 1 if problems else 0
 
 

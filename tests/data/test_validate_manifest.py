@@ -33,6 +33,22 @@ def test_check_file(tmp_path, capsys):
     assert "missing.json" in capsys.readouterr().err
 
 
+def test_a_version_2_manifest_reports_its_views_and_their_problems(tmp_path, capsys):
+    import numpy as np
+
+    from rmd_tf.data.manifest import Manifest, ViewRecord
+
+    manifest = good_manifest(tmp_path)
+    pair = manifest.pairs[0]
+    views = [ViewRecord(pair.scene, pair.image1, pair.K1, np.eye(4), 2.0, pair.height, pair.width, "sfm", [1]),
+             ViewRecord(pair.scene, pair.image2, pair.K2, np.eye(4), 2.0, pair.height, pair.width, "sfm", [0, 5])]
+    path = written(tmp_path, Manifest("sfm", manifest.pairs, views=views))
+    assert cli.check_file(path) == 1
+    out = capsys.readouterr().out
+    assert f"{len(manifest.pairs)} pair(s), 2 view(s), 1 problem(s)" in out
+    assert f"views[1] (scene {pair.scene!r}) partners: [5] name no other of the scene's 2 view(s)" in out
+
+
 def test_main_in_process(tmp_path, capsys):
     good = written(tmp_path / "good", good_manifest(tmp_path / "good"))
     bad = bad_manifest_file(tmp_path / "bad")
