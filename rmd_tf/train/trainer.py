@@ -160,6 +160,12 @@ class Trainer:
         return distinct_batches(components.pairs_per_epoch(self.config.data), self.config.data.pipeline.batch_size)
 
     @property
+    def images_per_step(self) -> int:
+        """Images through the network per step: V views of each of the batch's samples."""
+        pipeline = self.config.data.pipeline
+        return pipeline.views_per_sample * pipeline.batch_size
+
+    @property
     def step(self) -> int:
         return int(self.optimizer.iterations.numpy())
 
@@ -201,7 +207,6 @@ class Trainer:
 
     # -------------------------------------------------------------- summaries
     def _scalars(self, logs: dict, steps_per_second: float | None) -> None:
-        batch_size = self.config.data.pipeline.batch_size
         with self.writer.as_default(step=self.step):
             for name, value in logs.items():  # "loss", every term of `TERMS` and each per scale
                 if name != "finite":
@@ -209,7 +214,7 @@ class Trainer:
             tf.summary.scalar("learning_rate", self.optimizer.learning_rate)
             if steps_per_second is not None:
                 tf.summary.scalar("speed/steps_per_second", steps_per_second)
-                tf.summary.scalar("speed/images_per_second", steps_per_second * 2 * batch_size)
+                tf.summary.scalar("speed/images_per_second", steps_per_second * self.images_per_step)
             tf.summary.scalar("nonfinite_steps", self.nonfinite_steps)
 
     def _images(self, batch) -> None:
@@ -294,7 +299,7 @@ class Trainer:
         if rate is None:
             speed = "img/s and ETA after the next step"
         else:
-            speed = (f"{rate * 2 * self.config.data.pipeline.batch_size:.2f} img/s  "
+            speed = (f"{rate * self.images_per_step:.2f} img/s  "
                      f"ETA {_duration(self._remaining_seconds(step, rate, elapsed))}")
         logging.info("step %d/%d  loss %.4f  (%s)  %s", step, self.max_steps, float(logs["loss"]), terms, speed)
 
