@@ -140,7 +140,8 @@ def indoor():
     return synthetic.render_sequence("indoor", 3, 3, 48, 64)
 
 
-@pytest.mark.parametrize("config", [MIN, MEAN], ids=["min", "mean"])
+# The suite's time budget: "mean" runs with the slow tests (`-m slow`), "min" (the default) always.
+@pytest.mark.parametrize("config", [MIN, pytest.param(MEAN, marks=pytest.mark.slow)], ids=["min", "mean"])
 def test_ground_truth_depth_gives_the_lowest_loss_on_three_frames(indoor, config):
     rows, columns = np.mgrid[:48, :64]
     bump = 1.0 + 0.5 * np.exp(-((rows - 24.0) ** 2 + (columns - 32.0) ** 2) / (2 * 10.0**2))
@@ -188,6 +189,7 @@ def test_min_ignores_an_occluded_source_per_pixel(indoor):
         assert float(mean[name][0]) > 1.5 * float(clean[name][0]), name
 
 
+@pytest.mark.slow  # the per-pixel check above runs in the default suite
 def test_min_lowers_the_cost_of_an_occlusion_in_the_full_loss(indoor):
     def loss(config, images=None):
         return float(losses.multi_view_loss(**sequence_views(indoor, indoor.depths, images), config=config).total[0])
@@ -238,6 +240,7 @@ def test_finite_float32_for_bfloat16_network_outputs(config):
         assert gradient is not None and np.all(np.isfinite(gradient.numpy())) and np.any(gradient.numpy())
 
 
+@pytest.mark.slow  # XLA compiling the loss: about 25 s on 2 cores
 def test_compiles_with_xla_like_the_training_step():
     """The step compiles the loss with XLA (--loss_jit_compile): same values as eager, padding included.
 
