@@ -142,10 +142,7 @@ class PairRecord:
         Raises:
             FormatError: naming `where`, the scene (when readable) and the field.
         """
-        item = _expect(item, dict, "an object", where)
-        if isinstance(item.get("scene"), str):
-            where += f" (scene {item['scene']!r})"
-        _check_fields(item, _REQUIRED_FIELDS, _OPTIONAL_FIELDS, where)
+        item, where = _record_object(item, _REQUIRED_FIELDS, _OPTIONAL_FIELDS, where)
         values = {}
         for name, value in item.items():
             at = f"{where}, field {name!r}"
@@ -196,10 +193,7 @@ class ViewRecord:
     @classmethod
     def from_json(cls, item: object, where: str) -> ViewRecord:
         """Parses one JSON view strictly, as `PairRecord.from_json` does a pair."""
-        item = _expect(item, dict, "an object", where)
-        if isinstance(item.get("scene"), str):
-            where += f" (scene {item['scene']!r})"
-        _check_fields(item, _VIEW_REQUIRED_FIELDS, _VIEW_OPTIONAL_FIELDS, where)
+        item, where = _record_object(item, _VIEW_REQUIRED_FIELDS, _VIEW_OPTIONAL_FIELDS, where)
         values = {}
         for name, value in item.items():
             at = f"{where}, field {name!r}"
@@ -292,6 +286,15 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
     views = _expect(data.get(_VIEWS_FIELD, []), list, "an array", f"{path}: field 'views'")
     views = [ViewRecord.from_json(item, f"{path}: views[{index}]") for index, item in enumerate(views)]
     return Manifest(dataset, records, path, views)
+
+
+def _record_object(item: object, required: Sequence[str], optional: Sequence[str], where: str) -> tuple[dict, str]:
+    """A record's JSON object with its fields checked, and `where` naming its scene when readable."""
+    item = _expect(item, dict, "an object", where)
+    if isinstance(item.get("scene"), str):
+        where += f" (scene {item['scene']!r})"
+    _check_fields(item, required, optional, where)
+    return item, where
 
 
 def _check_fields(item: dict, required: Sequence[str], optional: Sequence[str], where: str) -> None:

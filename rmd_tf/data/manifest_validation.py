@@ -116,13 +116,7 @@ def _views_problems(views: Sequence[ViewRecord], root: Path | None, check_images
         per_scene[view.scene] = position[-1] + 1
     problems = []
     for index, view in enumerate(views):
-        found = []
-        for name in ("scene", "dataset"):
-            if not isinstance(getattr(view, name), str) or not getattr(view, name):
-                found.append((name, "must be a non-empty string"))
-        for name in ("height", "width"):
-            if not _is_int(getattr(view, name)):
-                found.append((name, f"must be a positive integer, got {getattr(view, name)!r}"))
+        found = _name_and_size_problems(view)
         found += [("K", m) for m in _intrinsics_problems(view.K, view.height, view.width)]
         found += [("cam_from_world", m) for m in _pose_problems(view.cam_from_world)]
         if not (_is_number(view.median_depth) and math.isfinite(view.median_depth) and view.median_depth > 0):
@@ -156,13 +150,7 @@ def require_valid(
 
 
 def _value_problems(record: PairRecord) -> list[tuple[str, str]]:
-    found = []
-    for name in ("scene", "dataset"):
-        if not isinstance(getattr(record, name), str) or not getattr(record, name):
-            found.append((name, "must be a non-empty string"))
-    for name in ("height", "width"):
-        if not _is_int(getattr(record, name)):
-            found.append((name, f"must be a positive integer, got {getattr(record, name)!r}"))
+    found = _name_and_size_problems(record)
     for name in ("K1", "K2"):
         messages = _intrinsics_problems(getattr(record, name), record.height, record.width)
         found += [(name, message) for message in messages]
@@ -175,6 +163,18 @@ def _value_problems(record: PairRecord) -> list[tuple[str, str]]:
         value = getattr(record, name)
         if value is not None and not _is_int(value, minimum=0):
             found.append((name, f"must be a non-negative integer, got {value!r}"))
+    return found
+
+
+def _name_and_size_problems(record: PairRecord | ViewRecord) -> list[tuple[str, str]]:
+    """Scene and data-set names, and the stored image size, of a pair or a view."""
+    found = []
+    for name in ("scene", "dataset"):
+        if not isinstance(getattr(record, name), str) or not getattr(record, name):
+            found.append((name, "must be a non-empty string"))
+    for name in ("height", "width"):
+        if not _is_int(getattr(record, name)):
+            found.append((name, f"must be a positive integer, got {getattr(record, name)!r}"))
     return found
 
 
