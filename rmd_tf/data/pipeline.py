@@ -293,7 +293,7 @@ def _distinct_slots(count: tf.Tensor, draws: int, seed: tf.Tensor) -> tf.Tensor:
         free = tf.maximum(count - m, 1)
         pick = tf.minimum(tf.cast(u[:, m] * tf.cast(free, tf.float32), tf.int32), free - 1)
         if m > 0:
-            for earlier in sorted_slots(taken):
+            for earlier in _sorted_slots(taken):
                 pick = tf.where(pick >= earlier, pick + 1, pick)
         # beyond the candidates: with replacement
         pick = tf.where(count > m, pick, tf.minimum(tf.cast(u[:, m] * tf.cast(count, tf.float32), tf.int32),
@@ -302,7 +302,7 @@ def _distinct_slots(count: tf.Tensor, draws: int, seed: tf.Tensor) -> tf.Tensor:
     return tf.stack(taken, axis=1)
 
 
-def sorted_slots(taken: list[tf.Tensor]) -> list[tf.Tensor]:
+def _sorted_slots(taken: list[tf.Tensor]) -> list[tf.Tensor]:
     """The slots taken so far, per element in increasing order (a list of [M] tensors)."""
     stacked = tf.sort(tf.stack(taken, axis=1), axis=1)
     return [stacked[:, i] for i in range(len(taken))]
@@ -513,14 +513,6 @@ def make_dataset(
         deterministic=config.deterministic,
     )
     return pairs.batch(config.batch_size, drop_remainder=True).prefetch(tf.data.AUTOTUNE)
-
-
-def pairs_per_epoch(table: ViewTable, views_per_scene: int | None) -> int:
-    """How many pairs one epoch of `table` has (`epoch_pairs`)."""
-    if views_per_scene is None:
-        return len(table.group_scene)
-    scenes = table.group_scene if table.sampling == PAIRS else table.group_scene[table.partner_count > 0]
-    return views_per_scene * len(np.unique(scenes))
 
 
 def _normalised_weights(weights: Sequence[float] | None, count: int) -> list[float]:
