@@ -53,16 +53,23 @@ class DepthExport(tf.Module):
     def __init__(self, model: keras.Model, height: int, width: int):
         super().__init__(name="rmd_tf_depth")
         check_input_size(height, width)
-        self.model = model
         self.height = height
         self.width = width
+        # The four signatures call this one function, so a SavedModel holds the network's graph
+        # once rather than four times, and the module tracks the network's variables rather than
+        # its Keras layers (some 2,600 objects that loading would recreate). Both halve the time
+        # `tf.saved_model.load` takes (README, "Start-up").
+        self.network_variables = list(model.variables)
+        self.network = tf.function(
+            lambda resized: tf.cast(model(resized, training=False)[0], tf.float32),
+            input_signature=[tf.TensorSpec([None, height, width, 3], tf.float32, name="resized")],
+        )
 
     def _log_relative(self, images: tf.Tensor) -> tf.Tensor:
         """D_rel [B, H, W, 1] at the size of `images`: resized in log space, before the exp."""
         size = tf.shape(images)[1:3]
         resized = tf.image.resize(images, [self.height, self.width], antialias=True)
-        relative = tf.cast(self.model(resized, training=False)[0], tf.float32)
-        return tf.image.resize(relative, size)
+        return tf.image.resize(self.network(resized), size)
 
     def _depths(self, images: tf.Tensor, median_depth: tf.Tensor | None = None) -> dict:
         """exp(D_rel), and with μ the real depth μ · exp(D_rel) (`rmd_tf.model.scale`)."""

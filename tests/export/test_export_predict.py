@@ -76,6 +76,24 @@ def test_median_depth_and_sparse_samples_scale_exactly(exported, rng):
         loaded.signatures["with_sparse_depth"](images=images, sparse_depth=tf.zeros((2, 40, 60)))
 
 
+def test_the_saved_model_holds_the_network_once_and_no_keras_layers(exported):
+    """What keeps `tf.saved_model.load` fast: one copy of the network's graph, which the four
+    signatures call, and the variables tracked without the Keras layer objects around them."""
+    from tensorflow.core.protobuf import saved_model_pb2
+
+    path, model, _ = exported
+    saved = saved_model_pb2.SavedModel.FromString((path / "saved_model.pb").read_bytes())
+    graph = saved.meta_graphs[0]
+    convolutions = {function.signature.name: sum(node.op == "Conv2D" for node in function.node_def)
+                    for function in graph.graph_def.library.function}
+    with_network = [name for name, count in convolutions.items() if count]
+    assert len(with_network) == 1, with_network
+    assert convolutions[with_network[0]] == sum(isinstance(layer, keras.layers.Conv2D) for layer in model._flatten_layers())
+    kinds = [node.WhichOneof("kind") for node in graph.object_graph_def.nodes]
+    assert kinds.count("variable") == len(model.variables)
+    assert len(kinds) < len(model.variables) + 60, "the Keras layers are in the object graph"
+
+
 @pytest.mark.slow  # the README's Tests section lists the slow tests
 def test_loading_needs_only_tensorflow(exported):
     path = exported[0]
