@@ -77,7 +77,7 @@ DEMO_OVERRIDES = {
     "keep_checkpoints": 5,
     "summary_every_steps": 5,
     "image_summary_every_steps": 200,
-    # A short run: its first step matters more than 2-4% per step (--shared_loss_parts).
+    # A short run: its first step matters more than 3-4% per step (--shared_loss_parts).
     "shared_loss_parts": True,
 }
 DEMO_TRAINING = config_flags.override(TrainConfig(), **DEMO_OVERRIDES)

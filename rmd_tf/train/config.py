@@ -116,8 +116,8 @@ class RuntimeConfig:
     )
     shared_loss_parts: bool = setting(
         False, "Trace and compile the loss as two functions that every target and scale shares "
-               "(rmd_tf.losses.compiled_loss), not one over all of them: on 2 CPU cores the first step "
-               "comes about 20 s (a quarter) sooner and each later step is 2-4% slower. For short runs "
+               "(rmd_tf.losses.compiled_loss), not one over all of them: on 2 CPU cores tracing is a third "
+               "shorter, the first step comes 6-26% sooner and each later step is 3-4% slower. For short runs "
                "(rmd-demo uses it); leave it off for long training.",
     )
     xla_cache_dir: str = setting(
