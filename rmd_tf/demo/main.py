@@ -142,13 +142,37 @@ def train_model(run_dir: Path, manifests: list[Path], config: TrainConfig,
     summary_path = run_dir / TRAINING_SUMMARY
     start = time.monotonic()
     trainer = Trainer(config)
+    setup_seconds = time.monotonic() - start
     result = trainer.run()
     if result["step"] == trainer.start_step and summary_path.is_file():  # finished before: nothing ran now
         return json.loads(summary_path.read_text(encoding="utf-8"))
     previous = json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.is_file() else {}
     result["seconds"] = previous.get("seconds", 0.0) + time.monotonic() - start
+    result["setup_seconds"] = setup_seconds  # this call's: building the model, the data and the step
     write_text_atomic(summary_path, json.dumps(result, indent=1) + "\n")
     return result
+
+
+def precision_note(precision: str) -> str:
+    """What `--precision=auto` chose on this machine, in words ("" for an explicit precision)."""
+    if precision != "auto":
+        return ""
+    from rmd_tf.train.components import choose_precision, cpu_has_bfloat16  # noqa: PLC0415
+
+    cpu = "AMX or AVX512-BF16" if cpu_has_bfloat16() else "no AMX or AVX512-BF16"
+    return f" (here {choose_precision(precision)}: {cpu} in this CPU's flags)"
+
+
+def start_up_lines(training: dict) -> list[str]:
+    """The report's start-up line: building, the first step, the steady rate (of the last call)."""
+    first, rate = training.get("first_step_seconds"), training.get("steps_per_second")
+    if first is None:
+        return []
+    line = (f"- start-up: building the model, data pipeline and step took {training.get('setup_seconds', 0.0):.0f} s, "
+            f"the first step {first:.0f} s (tracing and compiling the step function)")
+    if rate:
+        line += f"; the later steps {1.0 / rate:.2f} s each (checkpoints included)"
+    return [line + "."]
 
 
 def loss_history(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -293,9 +317,10 @@ def report(root: Path, timings: dict, data: dict, preprocessing: dict, training:
         "", "## Training (`runs/demo`)", "",
         (f"- {training['step']} steps at {pipeline.width}×{pipeline.height}, {pipeline.batch_size} pairs per step, "
         f"lr {config.optimizer.learning_rate:g}, encoder weights `{runtime.encoder_weights}`, "
-        f"precision `{runtime.precision}`, "
+        f"precision `{runtime.precision}`{precision_note(runtime.precision)}, "
         f"scale transform on; stopped by {'the time limit' if training.get('time_limit_reached') else 'max_steps'}"
         f" after {training['seconds']:.0f} s."),
+        *start_up_lines(training),
         (f"- final loss {training.get('loss', float('nan')):.4f}; {training['nonfinite_steps']} non-finite steps "
         "skipped. Curve: `figures/loss.png`."),
         f"- SavedModel: `{export}`.",

@@ -313,7 +313,7 @@ class Trainer:
 
     def _loop(self) -> dict:
         run, max_minutes = self.config.run, self.config.schedule.max_minutes
-        consecutive_bad, logs, rate = 0, {}, None
+        consecutive_bad, logs, rate, first_step_seconds = 0, {}, None, None
         start = time.monotonic()
         last_log, step_rate = start, StepRate()
         iterator = iter(self.dataset)
@@ -340,9 +340,10 @@ class Trainer:
             consecutive_bad = 0
             step, now = self.step, time.monotonic()
             rate = step_rate.update(step, now)
-            if rate is None:
+            if rate is None:  # this process's first step
+                first_step_seconds = now - start
                 logging.info("first step in %.1f s (tracing and compiling the step function included; "
-                             "the rate and ETA leave it out)", now - start)
+                             "the rate and ETA leave it out)", first_step_seconds)
             if step % run.summary_every_steps == 0:
                 self._scalars(logs, rate)
             if step % run.image_summary_every_steps == 0:
@@ -366,5 +367,8 @@ class Trainer:
             "nonfinite_steps": int(self.nonfinite_steps.numpy()),
             # this process's steps after its first (`StepRate`), checkpoints included; None for one step
             "steps_per_second": rate,
+            # from the loop's start to the end of this process's first step (tracing, compiling, the
+            # first batch); None when no step ran
+            "first_step_seconds": first_step_seconds,
             **{k: float(v) for k, v in logs.items() if k != "finite"},
         }

@@ -1,6 +1,7 @@
 """rmd-demo end to end: a tiny run checks every artefact; a slow run checks that training helps."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -41,6 +42,12 @@ def test_tiny_demo_writes_every_artefact(tmp_path):
     assert "| Middlebury 2014 Motorcycle | trained | 1 |" in report
     summary = json.loads((tmp_path / "results" / "summary.json").read_text())
     assert summary["training"]["step"] == 2
+    # How many steps ran and how long start-up took, in the report.
+    training = summary["training"]
+    assert 0 < training["setup_seconds"] and 0 < training["first_step_seconds"] < training["seconds"]
+    assert "- 2 steps at 96×64" in report
+    assert f"the first step {training['first_step_seconds']:.0f} s (tracing and compiling" in report
+    assert re.search(r"precision `auto` \(here (float32|mixed_bfloat16): (no )?AMX or AVX512-BF16", report)
     for model in ("trained", "untrained"):
         assert set(summary[model]) == {"synthetic_indoor", "synthetic_outdoor", "middlebury"}
         assert all(np.isfinite(m["abs_rel"]) and m["abs_rel"] > 0 for m in summary[model].values())
