@@ -63,6 +63,7 @@ class DepthExport(tf.Module):
         self.network = tf.function(
             lambda resized: tf.cast(model(resized, training=False)[0], tf.float32),
             input_signature=[tf.TensorSpec([None, height, width, 3], tf.float32, name="resized")],
+            autograph=False,  # no tensor-dependent Python control flow; converting Keras' code costs time
         )
 
     def _log_relative(self, images: tf.Tensor) -> tf.Tensor:
