@@ -54,7 +54,9 @@ PROGRESS_EVERY_S = 10.0
 
 def define_flags() -> None:
     flags.DEFINE_string("model", None, "SavedModel folder (rmd-export) or training run folder.")
-    flags.DEFINE_string("checkpoint", "", "With a run folder: a checkpoint prefix (default: the latest).")
+    flags.DEFINE_string("checkpoint", "", "With a run folder: a checkpoint prefix "
+                        "(default: the run's newest model: its serving/ copy, with batch-norm statistics "
+                        "recomputed, when that is as new as the latest checkpoint, else the latest checkpoint).")
     flags.DEFINE_list("benchmark", None, f"Benchmarks to evaluate, comma-separated: {', '.join(BENCHMARKS)}.")
     flags.DEFINE_list("data_dir", [], "One data folder per benchmark (same order), or one root holding "
                       "<root>/<benchmark> folders. middlebury needs none.")

@@ -32,7 +32,9 @@ ONNX_PACKAGES = ("tf2onnx", "onnxruntime")
 
 def define_flags() -> None:
     flags.DEFINE_string("model_dir", None, "Training run folder (flags.json + checkpoints/).")
-    flags.DEFINE_string("checkpoint", "", "A specific checkpoint prefix (default: the run's latest).")
+    flags.DEFINE_string("checkpoint", "", "A specific checkpoint prefix "
+                        "(default: the run's newest model: its serving/ copy, with batch-norm statistics "
+                        "recomputed, when that is as new as the latest checkpoint, else the latest checkpoint).")
     flags.DEFINE_string("output_dir", None, "Folder to create for the export (must not exist).")
     flags.DEFINE_enum("format", "saved_model", FORMATS,
                       "saved_model: any image size, resized inside. tflite, onnx: the network alone at the "
