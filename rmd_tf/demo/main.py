@@ -142,13 +142,11 @@ def train_model(run_dir: Path, manifests: list[Path], config: TrainConfig,
     summary_path = run_dir / TRAINING_SUMMARY
     start = time.monotonic()
     trainer = Trainer(config)
-    setup_seconds = time.monotonic() - start
     result = trainer.run()
     if result["step"] == trainer.start_step and summary_path.is_file():  # finished before: nothing ran now
         return json.loads(summary_path.read_text(encoding="utf-8"))
     previous = json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.is_file() else {}
     result["seconds"] = previous.get("seconds", 0.0) + time.monotonic() - start
-    result["setup_seconds"] = setup_seconds  # this call's: building the model, the data and the step
     write_text_atomic(summary_path, json.dumps(result, indent=1) + "\n")
     return result
 

@@ -244,6 +244,7 @@ class Trainer:
 
         Nothing is written before `_build` has checked everything that can refuse the run.
         """
+        started = time.monotonic()
         self._build()
         self._report_changed_settings()
         previous = {number: signal.signal(number, self._on_stop_signal) for number in STOP_SIGNALS}
@@ -251,7 +252,8 @@ class Trainer:
             write_run_config(self.run_dir, self.config)
             self.writer = tf.summary.create_file_writer(str(self.run_dir.summaries))
             try:
-                return self._loop()
+                # setup_seconds: building the model, the optimizer, the data and the step, and restoring
+                return {**self._loop(), "setup_seconds": self._loop_started - started}
             finally:
                 self.writer.flush()
         finally:
@@ -314,7 +316,7 @@ class Trainer:
     def _loop(self) -> dict:
         run, max_minutes = self.config.run, self.config.schedule.max_minutes
         consecutive_bad, logs, rate, first_step_seconds = 0, {}, None, None
-        start = time.monotonic()
+        start = self._loop_started = time.monotonic()
         last_log, step_rate = start, StepRate()
         iterator = iter(self.dataset)
         while self.step < self.max_steps and not (self.stop_requested or self.time_limit_reached):

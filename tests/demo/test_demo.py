@@ -44,7 +44,9 @@ def test_tiny_demo_writes_every_artefact(tmp_path):
     assert summary["training"]["step"] == 2
     # How many steps ran and how long start-up took, in the report.
     training = summary["training"]
-    assert 0 < training["setup_seconds"] and 0 < training["first_step_seconds"] < training["seconds"]
+    # Building ResNet50 and the data pipeline takes seconds; the first step more (its trace).
+    assert 0.5 < training["setup_seconds"] and 0.5 < training["first_step_seconds"] < training["seconds"]
+    assert f"step took {training['setup_seconds']:.0f} s, " in report
     assert "- 2 steps at 96×64" in report
     assert f"the first step {training['first_step_seconds']:.0f} s (tracing and compiling" in report
     assert re.search(r"precision `auto` \(here (float32|mixed_bfloat16): (no )?AMX or AVX512-BF16", report)
