@@ -74,7 +74,8 @@ def main(argv):
     layouts = {kind: layout(training_depths(datasets, kind)) for kind in KINDS}
     table = {}
     for kind in KINDS:
-        tests = [np.load(path) for path in sorted((datasets / "benchmarks" / f"synthetic_{kind}" / "depth").glob("*.npy"))]
+        folder = datasets / "benchmarks" / f"synthetic_{kind}" / "depth"
+        tests = [np.load(path) for path in sorted(folder.glob("*.npy"))]
         table[f"held-out {kind}"] = scores(tests, {kind: layouts[kind]}, slopes)
     table["Middlebury"] = scores([load_motorcycle().depth], layouts, slopes)
     columns = sorted({key for row in table.values() for key in row} - {"images"},
@@ -82,7 +83,8 @@ def main(argv):
     print("| test set | images | " + " | ".join(columns) + " |")
     print("| --- | ---: | " + " | ".join("---:" for _ in columns) + " |")
     for name, row in table.items():
-        print(f"| {name} | {row['images']} | " + " | ".join(f"{row[c]:.3f}" if c in row else "" for c in columns) + " |")
+        cells = [f"{row[c]:.3f}" if c in row else "" for c in columns]
+        print(f"| {name} | {row['images']} | " + " | ".join(cells) + " |")
     print(json.dumps(table))
 
 

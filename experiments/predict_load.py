@@ -39,7 +39,8 @@ flags.DEFINE_integer("width", 512, "The network's input width (a multiple of 32)
 flags.DEFINE_integer("repeats", 3, "Timed rounds (one untimed round warms the page cache first).")
 FLAGS = flags.FLAGS
 
-LOAD_CODE = "import time, tensorflow as tf; t = time.perf_counter(); tf.saved_model.load({!r}); print(time.perf_counter() - t)"
+LOAD_CODE = ("import time, tensorflow as tf; t = time.perf_counter(); tf.saved_model.load({!r}); "
+             "print(time.perf_counter() - t)")
 
 
 class InlinedExport(DepthExport):

@@ -80,11 +80,14 @@ class DepthExport(tf.Module):
             depths["depth"] = scale_transform(log_relative, median_depth)
         return depths
 
-    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.float32, name="images")])
+    # No autograph for the signatures either: no tensor-dependent Python control flow, and
+    # autograph re-reads this file's source when it traces (a process started before an edit
+    # of the file then converts the wrong lines).
+    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.float32, name="images")], autograph=False)
     def serve_float(self, images):
         return self._depths(images)
 
-    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="images")])
+    @tf.function(input_signature=[tf.TensorSpec([None, None, None, 3], tf.uint8, name="images")], autograph=False)
     def serve_uint8(self, images):
         return self._depths(tf.cast(images, tf.float32) / 255.0)
 
@@ -92,7 +95,8 @@ class DepthExport(tf.Module):
         input_signature=[
             tf.TensorSpec([None, None, None, 3], tf.float32, name="images"),
             tf.TensorSpec([None], tf.float32, name="median_depth"),
-        ]
+        ],
+        autograph=False,
     )
     def with_median_depth(self, images, median_depth):
         return self._depths(images, median_depth)
@@ -101,7 +105,8 @@ class DepthExport(tf.Module):
         input_signature=[
             tf.TensorSpec([None, None, None, 3], tf.float32, name="images"),
             tf.TensorSpec([None, None, None], tf.float32, name="sparse_depth"),
-        ]
+        ],
+        autograph=False,
     )
     def with_sparse_depth(self, images, sparse_depth):
         batch = tf.shape(sparse_depth)[0]

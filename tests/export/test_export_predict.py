@@ -88,7 +88,8 @@ def test_the_saved_model_holds_the_network_once_and_no_keras_layers(exported):
                     for function in graph.graph_def.library.function}
     with_network = [name for name, count in convolutions.items() if count]
     assert len(with_network) == 1, with_network
-    assert convolutions[with_network[0]] == sum(isinstance(layer, keras.layers.Conv2D) for layer in model._flatten_layers())
+    layers = model._flatten_layers()  # noqa: SLF001  (every nested layer, the encoder's too)
+    assert convolutions[with_network[0]] == sum(isinstance(layer, keras.layers.Conv2D) for layer in layers)
     kinds = [node.WhichOneof("kind") for node in graph.object_graph_def.nodes]
     assert kinds.count("variable") == len(model.variables)
     assert len(kinds) < len(model.variables) + 60, "the Keras layers are in the object graph"
