@@ -46,10 +46,10 @@ LOAD_CODE = ("import time, tensorflow as tf; t = time.perf_counter(); tf.saved_m
 class InlinedExport(DepthExport):
     """The layout before: the network traced into every signature, the Keras model tracked."""
 
-    def __init__(self, model: keras.Model, height: int, width: int):
-        super().__init__(model, height, width)
-        del self.network_variables
-        self.model = model
+    def __init__(self, model: keras.Model, height: int, width: int):  # pylint: disable=super-init-not-called
+        # Not DepthExport.__init__: its network function would be saved too, which the old layout had not.
+        tf.Module.__init__(self, name="rmd_tf_depth")
+        self.height, self.width, self.model = height, width, model
 
     def _log_relative(self, images: tf.Tensor) -> tf.Tensor:
         size = tf.shape(images)[1:3]
