@@ -40,6 +40,8 @@ def define_flags() -> None:
     flags.DEFINE_boolean("skip_bad", True, "Evaluate what can be read; record the rest.")
     flags.DEFINE_integer("batch_size", 8, "Images per inference batch.")
     flags.DEFINE_integer("limit", 0, "Images per benchmark (0: all), for a quick look.")
+    flags.DEFINE_boolean("resume", False, "Pass --resume to each rmd-evaluate: keep the benchmarks an earlier "
+                         "run of the same job finished (after a stop, or to add a model or a benchmark).")
     flags.mark_flags_as_required(["output_dir"])
 
 
@@ -81,7 +83,7 @@ def evaluate_model(label: str, path: str, keys: list[str], folders: list[str], o
     command = [sys.executable, "-m", "rmd_tf.evaluation.main", f"--model={path}",
                f"--benchmark={','.join(keys)}", f"--output_dir={output}", f"--training_set={label}",
                f"--batch_size={FLAGS.batch_size}", f"--limit={FLAGS.limit}",
-               "--skip_bad" if FLAGS.skip_bad else "--noskip_bad"]
+               "--skip_bad" if FLAGS.skip_bad else "--noskip_bad", "--resume" if FLAGS.resume else "--noresume"]
     if folders:
         command.append(f"--data_dir={','.join(folders)}")
     if "kitti_eigen" in keys:

@@ -60,6 +60,7 @@ class BenchmarkResult:
     failures: list[tuple[str, str]]  # (sample name, reason)
     total: int  # samples listed
     seconds: float
+    job: dict | None = None  # what produced it (model files, data, options), for `rmd-evaluate --resume`
 
     @property
     def mean(self) -> dict[str, float] | None:
@@ -76,6 +77,7 @@ class BenchmarkResult:
             "failures": [{"name": n, "reason": r} for n, r in self.failures],
             "seconds": round(self.seconds, 2),
             "metrics": self.mean,
+            **({"job": self.job} if self.job is not None else {}),
         }
 
 
@@ -199,6 +201,34 @@ def per_image_csv(result: BenchmarkResult) -> str:
     for name, reason in result.failures:
         writer.writerow([name, f"failed: {reason}", "", "", *([""] * len(METRICS))])
     return buffer.getvalue()
+
+
+def read_benchmark_result(benchmark: Benchmark, output_dir: Path) -> BenchmarkResult:
+    """The result `write_benchmark_outputs` wrote for `benchmark` under `output_dir`, read back.
+
+    Metrics come from per_image.csv (6 decimals), so means agree with the written ones to ~1e-6.
+
+    Raises:
+        FormatError: a file is missing or malformed (naming it).
+    """
+    folder = Path(output_dir) / benchmark.key
+    paths = folder / "summary.json", folder / "per_image.csv"
+    try:
+        summary = json.loads(paths[0].read_text(encoding="utf-8"))
+        rows = list(csv.DictReader(io.StringIO(paths[1].read_text(encoding="utf-8"))))
+        scores = [ImageScore(row["name"], {m: float(row[m]) for m in METRICS}, int(row["pixels"]),
+                             float(row["median_scale"])) for row in rows if row["status"] == "ok"]
+        failures = [(f["name"], f["reason"]) for f in summary["failures"]]
+        total, seconds = int(summary["images_listed"]), float(summary["seconds"])
+    except OSError as error:
+        raise FormatError(f"{error.filename}: cannot read: {error.strerror}") from error
+    except (ValueError, KeyError, TypeError) as error:
+        raise FormatError(f"{folder}: malformed results ({type(error).__name__}: {error})") from error
+    if len(scores) != summary.get("images_evaluated"):
+        raise FormatError(f"{paths[1]}: {len(scores)} evaluated rows, {paths[0]} says "
+                          f"{summary.get('images_evaluated')}")
+    return BenchmarkResult(benchmark.key, benchmark.title, benchmark.protocol, scores, failures, total, seconds,
+                           summary.get("job"))
 
 
 def write_benchmark_outputs(result: BenchmarkResult, output_dir: Path) -> dict[str, Path]:

@@ -18,11 +18,17 @@ Writes, under --output_dir:
 A missing or malformed file stops the job with an error naming it, unless
 --skip_bad: then bad images (and benchmarks whose index files are bad) are
 recorded and the rest are evaluated; the exit status is 1 when anything failed.
+
+With --resume, a benchmark that an earlier run of the same job finished in --output_dir
+(the same model files, data folder, image list and options, which each
+<benchmark>/summary.json records under "job") is read back instead of evaluated again;
+any difference, or results written before the job was recorded, evaluates it anew.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -41,6 +47,7 @@ from rmd_tf.evaluation.benchmarks import (
 from rmd_tf.evaluation.evaluate import (
     BenchmarkResult,
     evaluate_benchmark,
+    read_benchmark_result,
     serving_predictor,
     write_benchmark_outputs,
 )
@@ -64,6 +71,9 @@ def define_flags() -> None:
     flags.DEFINE_integer("batch_size", 8, "Images per inference batch (consecutive same-size images).", lower_bound=1)
     flags.DEFINE_boolean("skip_bad", False, "Record bad images/benchmarks and evaluate the rest, "
                          "instead of stopping at the first.")
+    flags.DEFINE_boolean("resume", False, "Keep each benchmark that an earlier run of the same job (same model "
+                         "files, data, image list and options) finished in --output_dir, and evaluate only the "
+                         "rest. Without it every benchmark is evaluated and its results overwritten.")
     flags.DEFINE_integer("limit", 0, "Evaluate only the first N images of each benchmark (0: all).", lower_bound=0)
     flags.DEFINE_boolean("median_scaling", True, "Scale each prediction to the ground truth's median "
                          "(the paper's protocol). Without it the served depth is scored as it is, which is "
@@ -143,6 +153,57 @@ def open_benchmark(key: str, data_dir: Path | None) -> Benchmark:
     return benchmark
 
 
+def model_fingerprint(model: Path, checkpoint: str) -> str:
+    """SHA-256 over the files that fix a model's weights and graph: saved_model.pb, fingerprint.pb,
+    flags.json and every checkpoint index (each holds its tensors' checksums) under the folder, plus
+    --checkpoint and its index. A new checkpoint in a run folder changes it, which is deliberate."""
+    digest = hashlib.sha256(f"checkpoint={checkpoint}\n".encode())
+    files = [model / name for name in ("saved_model.pb", "fingerprint.pb", "flags.json")]
+    files += sorted(model.rglob("*.index")) if model.is_dir() else []
+    files += [Path(f"{checkpoint}.index")] if checkpoint else []
+    for path in files:
+        if path.is_file():
+            digest.update(f"{path.relative_to(model) if path.is_relative_to(model) else path}\n".encode())
+            digest.update(hashlib.sha256(path.read_bytes()).digest())
+    return digest.hexdigest()
+
+
+def job_record(benchmark: Benchmark, data_dir: Path | None, model_sha256: str) -> dict:
+    """What a benchmark's result depends on, JSON-normalised so that it compares with a stored one."""
+    names = hashlib.sha256("\n".join(benchmark.names()).encode()).hexdigest()
+    record = {
+        "model_sha256": model_sha256,
+        "data_dir": str(data_dir.resolve()) if data_dir else None,
+        "image_list_sha256": names,
+        "limit": FLAGS.limit,
+        "skip_bad": FLAGS.skip_bad,
+        "protocol": dataclasses.asdict(benchmark.protocol),
+        "reader_options": benchmark_options(benchmark.key),
+    }
+    return json.loads(json.dumps(record, default=lambda value: dataclasses.asdict(value)
+                                 if dataclasses.is_dataclass(value) else str(value)))
+
+
+def kept_result(benchmark: Benchmark, output_dir: Path, job: dict) -> BenchmarkResult | None:
+    """With --resume: the earlier result of this same job, or None (and why) when it must be evaluated."""
+    if not (output_dir / benchmark.key / "summary.json").is_file():
+        return None
+    try:
+        result = read_benchmark_result(benchmark, output_dir)
+    except FormatError as error:
+        print(f"{benchmark.key}: evaluated anew: the earlier results do not read ({error})")
+        return None
+    if result.job is None:
+        print(f"{benchmark.key}: evaluated anew: the earlier results do not record their job "
+              "(written before --resume existed)")
+        return None
+    if result.job != job:
+        differing = ", ".join(key for key in sorted({*job, *result.job}) if result.job.get(key) != job.get(key))
+        print(f"{benchmark.key}: evaluated anew: the earlier run had another {differing}")
+        return None
+    return result
+
+
 def training_set_label(model: Path) -> str:
     """'+'-joined datasets of the run's manifests, from flags.json (found through an export's metadata)."""
     from rmd_tf.export.saved_model import METADATA_FILE
@@ -209,19 +270,24 @@ def open_benchmarks(keys: list[str], folders: list[Path | None]) -> tuple[dict[s
 
 
 def evaluate_one(key: str, benchmark: Benchmark, predict, output_dir: Path, results: list[BenchmarkResult],
-                 failed: dict[str, str], labels: tuple[str, str, str], header: str) -> BenchmarkResult:
-    """Evaluates one benchmark, writes its outputs and the job's (still incomplete) summary."""
-    try:
-        result = evaluate_benchmark(benchmark, predict, FLAGS.batch_size, FLAGS.skip_bad, FLAGS.limit,
-                                    ProgressLine(key))
-    except RmdError as error:
-        write_job_outputs(output_dir, results, {**failed, key: str(error)}, False, labels, header)
-        raise
-    write_benchmark_outputs(result, output_dir)
+                 failed: dict[str, str], labels: tuple[str, str, str], header: str, job: dict) -> BenchmarkResult:
+    """Evaluates one benchmark (or with --resume keeps an earlier run's result of the same job),
+    writes its outputs and the job's (still incomplete) summary."""
+    result = kept_result(benchmark, output_dir, job) if FLAGS.resume else None
+    kept = result is not None
+    if not kept:
+        try:
+            result = evaluate_benchmark(benchmark, predict, FLAGS.batch_size, FLAGS.skip_bad, FLAGS.limit,
+                                        ProgressLine(key))
+        except RmdError as error:
+            write_job_outputs(output_dir, results, {**failed, key: str(error)}, False, labels, header)
+            raise
+        result.job = job
+        write_benchmark_outputs(result, output_dir)
     mean = result.mean or {}
     print(f"{key}: {len(result.scores)}/{result.total} images, abs_rel "
           f"{mean.get('abs_rel', float('nan')):.4f}, rmse {mean.get('rmse', float('nan')):.4f}, "
-          f"{len(result.failures)} failed")
+          f"{len(result.failures)} failed" + (" (kept from the earlier run of this job: --resume)" if kept else ""))
     write_job_outputs(output_dir, [*results, result], failed, False, labels, header)
     return result
 
@@ -235,7 +301,9 @@ def main(argv) -> int:
     output_dir = Path(FLAGS.output_dir)
     if output_dir.exists() and not output_dir.is_dir():
         raise InputError(f"--output_dir={output_dir} is a file, not a folder")
-    benchmarks, failed = open_benchmarks(keys, data_dirs(keys, FLAGS.data_dir))
+    folders = dict(zip(keys, data_dirs(keys, FLAGS.data_dir)))
+    benchmarks, failed = open_benchmarks(keys, list(folders.values()))
+    model_sha256 = model_fingerprint(Path(FLAGS.model), FLAGS.checkpoint)
     from rmd_tf.predict import check_predictor, load_predictor
 
     module = load_predictor(FLAGS.model, FLAGS.checkpoint or None)
@@ -248,13 +316,15 @@ def main(argv) -> int:
     with stop_signals():
         try:
             for key, benchmark in benchmarks.items():
-                results.append(evaluate_one(key, benchmark, predict, output_dir, results, failed, labels, header))
+                job = job_record(benchmark, folders[key], model_sha256)
+                results.append(evaluate_one(key, benchmark, predict, output_dir, results, failed, labels, header,
+                                            job))
         except Stopped as stop:  # the benchmarks finished so far are written; this one is not
             write_job_outputs(output_dir, results, {**failed, key: f"stopped by {stop.signal_name}"}, False, labels,
                               header)
             print(f"stopped by {stop.signal_name} during {key}: the benchmarks finished before it are in "
-                  f"{output_dir / 'summary.json'} (\"complete\": false); rerun the same command to evaluate "
-                  "again", file=sys.stderr)
+                  f"{output_dir / 'summary.json'} (\"complete\": false); rerun the same command with --resume to keep "
+                  "them and evaluate the rest", file=sys.stderr)
             return 1
     write_job_outputs(output_dir, results, failed, True, labels, header)
     print(f"results in {output_dir} (results.md, summary.json, <benchmark>/per_image.csv)")

@@ -1,6 +1,7 @@
 """The evaluator, the folder and Middlebury benchmarks, PFM, the tables, and rmd-evaluate end to end."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -14,7 +15,7 @@ from rmd_tf.evaluation.benchmarks import benchmark_class
 from rmd_tf.evaluation.benchmarks.base import Benchmark, Protocol, Sample
 from rmd_tf.evaluation.benchmarks.folder import Folder, read_depth_file, read_pfm, write_pfm
 from rmd_tf.evaluation.benchmarks.middlebury import Middlebury
-from rmd_tf.evaluation.evaluate import evaluate_benchmark, per_image_csv
+from rmd_tf.evaluation.evaluate import evaluate_benchmark, per_image_csv, read_benchmark_result, write_benchmark_outputs
 from rmd_tf.evaluation.tables import all_metrics_table, coverage, paper_style_table
 from rmd_tf.image_io import depth_png_bytes
 
@@ -280,6 +281,106 @@ def test_a_stopped_evaluation_keeps_the_finished_benchmarks_and_exits_1(own_data
     assert summary["benchmarks_failed"] == [{"benchmark": "middlebury", "reason": f"stopped by {signal_name}"}]
     assert (out / "folder" / "per_image.csv").is_file() and not (out / "middlebury").exists()
     assert (out / "results.md").read_text().startswith("**Incomplete")
+    assert "rerun the same command with --resume" in stderr
+
+
+def test_a_written_result_reads_back_with_the_same_metrics(own_data, tmp_path):
+    folder, _ = own_data
+    (folder / "depth" / "b.npy").write_bytes(b"junk")
+    benchmark = Folder(folder)
+    result = evaluate_benchmark(benchmark, lambda images: np.full(images.shape[:3], 3.0, np.float32), skip_bad=True)
+    result.job = {"model_sha256": "x"}
+    write_benchmark_outputs(result, tmp_path)
+    back = read_benchmark_result(benchmark, tmp_path)
+    assert [s.name for s in back.scores] == [s.name for s in result.scores] and back.failures == result.failures
+    assert (back.total, back.job, len(back.scores), len(back.failures)) == (3, {"model_sha256": "x"}, 2, 1)
+    for metric, value in result.mean.items():
+        assert back.mean[metric] == pytest.approx(value, abs=2e-6), metric
+    csv_path = tmp_path / "folder" / "per_image.csv"
+    csv_path.write_text(csv_path.read_text().splitlines()[0] + "\n")  # the rows lost
+    with pytest.raises(FormatError, match="0 evaluated rows"):
+        read_benchmark_result(benchmark, tmp_path)
+
+
+# A child `rmd-evaluate` whose model is a stand-in (no TensorFlow) predicting a constant; it
+# appends every batch's image height to the file named by RMD_TEST_PREDICTIONS.
+COUNTING_EVALUATION = """
+import os, sys
+import numpy as np
+import rmd_tf.evaluation.main as evaluation
+import rmd_tf.predict as predict
+
+predict.load_predictor = lambda path, checkpoint=None: object()
+predict.check_predictor = lambda module: None
+
+def serving_predictor(module):
+    def run(images):
+        with open(os.environ["RMD_TEST_PREDICTIONS"], "a") as log:
+            log.write(f"{images.shape[1]}\\n" * len(images))
+        return np.full(images.shape[:3], 3.0, np.float32)
+    return run
+
+evaluation.serving_predictor = serving_predictor
+sys.argv = ["rmd-evaluate", *sys.argv[1:]]
+evaluation.run()
+"""
+
+
+def test_resume_keeps_the_benchmarks_of_the_same_job_and_redoes_any_other(own_data, tmp_path):
+    folder, _ = own_data
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "saved_model.pb").write_bytes(b"one")
+    out, log = tmp_path / "eval", tmp_path / "predictions.txt"
+
+    def evaluate(*args):
+        log.unlink(missing_ok=True)
+        done = subprocess.run([sys.executable, "-c", COUNTING_EVALUATION, f"--model={model}", f"--output_dir={out}",
+                               f"--data_dir={folder}", "--training_set=none", *args], capture_output=True,
+                              text=True, timeout=120, check=False, env={**os.environ, "RMD_TEST_PREDICTIONS": str(log)})
+        assert done.returncode == 0, done.stderr
+        return done.stdout, (log.read_text().split() if log.exists() else [])
+
+    _, predicted = evaluate("--benchmark=folder")
+    assert len(predicted) == 3
+    first = json.loads((out / "folder" / "summary.json").read_text())
+    assert first["job"]["model_sha256"] and first["job"]["limit"] == 0
+
+    stdout, predicted = evaluate("--benchmark=folder,middlebury", "--resume")
+    assert len(predicted) == 1 and int(predicted[0]) > 100  # only Middlebury (its one large image) ran
+    assert "folder: 3/3 images" in stdout and "kept from the earlier run" in stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True and [b["benchmark"] for b in summary["benchmarks"]] == ["folder", "middlebury"]
+    assert summary["benchmarks"][0]["metrics"]["abs_rel"] == pytest.approx(first["metrics"]["abs_rel"], abs=2e-6)
+
+    _, predicted = evaluate("--benchmark=folder,middlebury")  # no --resume: everything again
+    assert len(predicted) == 4
+
+    (model / "saved_model.pb").write_bytes(b"two")  # another model in the same folder
+    stdout, predicted = evaluate("--benchmark=folder", "--resume")
+    assert len(predicted) == 3 and "the earlier run had another model_sha256\n" in stdout
+
+    stdout, predicted = evaluate("--benchmark=folder", "--resume", "--limit=2")
+    assert len(predicted) == 2 and "the earlier run had another limit\n" in stdout
+
+    stdout, predicted = evaluate("--benchmark=folder", "--resume", "--limit=2")
+    assert predicted == [] and "kept from the earlier run" in stdout
+
+
+def test_the_model_fingerprint_follows_the_weights_files_of_a_run(tmp_path):
+    from rmd_tf.evaluation.main import model_fingerprint
+
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "flags.json").write_text("{}")
+    (tmp_path / "checkpoints" / "ckpt-1.index").write_bytes(b"a")
+    (tmp_path / "checkpoints" / "ckpt-1.data-00000-of-00001").write_bytes(b"big")
+    first = model_fingerprint(tmp_path, "")
+    assert model_fingerprint(tmp_path, "") == first
+    (tmp_path / "checkpoints" / "ckpt-1.data-00000-of-00001").write_bytes(b"not read: the index has its checksums")
+    assert model_fingerprint(tmp_path, "") == first
+    assert model_fingerprint(tmp_path, str(tmp_path / "checkpoints" / "ckpt-1")) != first
+    (tmp_path / "checkpoints" / "ckpt-2.index").write_bytes(b"b")  # training went on
+    assert model_fingerprint(tmp_path, "") != first
 
 
 def test_depth_png_bytes_round_to_millimetres_keep_unknown_and_count_the_clipped(tmp_path):
