@@ -238,17 +238,25 @@ def test_cli_evaluates_several_benchmarks_and_skips_bad_files(run_dir, own_data,
     assert missing.returncode == 2 and "nowhere: no such data folder" in missing.stderr
 
 
-# A child `rmd-evaluate` whose model is a stand-in that answers at once on small images and, on
-# Middlebury's large one, waits for the parent's Ctrl-C (no TensorFlow: the test takes seconds).
-STOPPED_EVALUATION = """
-import sys, time
+# A child `rmd-evaluate` with a stand-in model (no TensorFlow: the tests take seconds): the
+# script is STAND_IN_MODEL + a `serving_predictor(module)` of the test's own + RUN_EVALUATION.
+STAND_IN_MODEL = """
+import os, sys, time
 import numpy as np
 import rmd_tf.evaluation.main as evaluation
 import rmd_tf.predict as predict
 
 predict.load_predictor = lambda path, checkpoint=None: object()
 predict.check_predictor = lambda module: None
+"""
+RUN_EVALUATION = """
+evaluation.serving_predictor = serving_predictor
+sys.argv = ["rmd-evaluate", *sys.argv[1:]]
+evaluation.run()
+"""
 
+# Answers at once on small images and, on Middlebury's large one, waits for the parent's Ctrl-C.
+STOPPED_EVALUATION = STAND_IN_MODEL + """
 def serving_predictor(module):
     def run(images):
         if images.shape[1] > 100:
@@ -256,11 +264,7 @@ def serving_predictor(module):
             time.sleep(120)
         return np.full(images.shape[:3], 3.0, np.float32)
     return run
-
-evaluation.serving_predictor = serving_predictor
-sys.argv = ["rmd-evaluate", *sys.argv[1:]]
-evaluation.run()
-"""
+""" + RUN_EVALUATION
 
 
 @pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
@@ -302,28 +306,15 @@ def test_a_written_result_reads_back_with_the_same_metrics(own_data, tmp_path):
         read_benchmark_result(benchmark, tmp_path)
 
 
-# A child `rmd-evaluate` whose model is a stand-in (no TensorFlow) predicting a constant; it
-# appends every batch's image height to the file named by RMD_TEST_PREDICTIONS.
-COUNTING_EVALUATION = """
-import os, sys
-import numpy as np
-import rmd_tf.evaluation.main as evaluation
-import rmd_tf.predict as predict
-
-predict.load_predictor = lambda path, checkpoint=None: object()
-predict.check_predictor = lambda module: None
-
+# Predicts a constant and appends each image's height to the file named by RMD_TEST_PREDICTIONS.
+COUNTING_EVALUATION = STAND_IN_MODEL + """
 def serving_predictor(module):
     def run(images):
         with open(os.environ["RMD_TEST_PREDICTIONS"], "a") as log:
             log.write(f"{images.shape[1]}\\n" * len(images))
         return np.full(images.shape[:3], 3.0, np.float32)
     return run
-
-evaluation.serving_predictor = serving_predictor
-sys.argv = ["rmd-evaluate", *sys.argv[1:]]
-evaluation.run()
-"""
+""" + RUN_EVALUATION
 
 
 def test_resume_keeps_the_benchmarks_of_the_same_job_and_redoes_any_other(own_data, tmp_path):
