@@ -1,14 +1,21 @@
-"""COLMAP through pycolmap: structure from motion on a folder of frames, and model import.
+"""COLMAP through pycolmap: structure from motion on a folder of frames, model import, undistortion.
 
 Everything leaves this module in the project's conventions (`rmd_tf.geometry`):
 COLMAP puts the centre of the top-left pixel at (0.5, 0.5), rmd_tf at (0, 0), so
 principal points are shifted by half a pixel on the way in and out.
+
+The warp is pinhole. A reconstruction whose cameras distort (COLMAP's SIMPLE_RADIAL when
+the intrinsics are not given, any model of an imported one) is undistorted first
+(`undistort`, COLMAP's image_undistorter): its images are resampled to PINHOLE cameras and
+the sparse points' pixels re-mapped, and K, μ and the manifest come from that model.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +25,10 @@ from rmd_tf.errors import FormatError, InputError
 
 COLMAP_PIXEL_OFFSET = 0.5
 MODEL_FILES = ("cameras", "images", "points3D")
+# Camera models without distortion terms: their images are used as they are.
+PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
+# Under a scene's folder: the undistorted images (images/) and their PINHOLE model (sparse/).
+UNDISTORTED_DIR = "undistorted"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +66,7 @@ def intrinsics_to_colmap_params(K: np.ndarray) -> str:
 
 
 def intrinsics_from_colmap(camera: pycolmap.Camera) -> np.ndarray:
-    """K [3, 3] of a pinhole-like COLMAP camera, in rmd_tf's pixel convention."""
+    """K [3, 3] of a pinhole COLMAP camera, in rmd_tf's pixel convention."""
     K = np.array(camera.calibration_matrix(), np.float64)
     K[0, 2] -= COLMAP_PIXEL_OFFSET
     K[1, 2] -= COLMAP_PIXEL_OFFSET
@@ -192,16 +203,108 @@ def read_model(path: str | os.PathLike) -> pycolmap.Reconstruction:
         raise FormatError(f"{path}: cannot read the COLMAP model: {error}") from error
 
 
+def registration_failure(reconstruction: pycolmap.Reconstruction | None, num_images: int,
+                         min_fraction: float) -> str | None:
+    """Why a scene's reconstruction is refused (--min_registered_fraction), None when it is kept.
+
+    A reconstruction that registered only a few of the scene's frames would be kept as if whole.
+    """
+    if reconstruction is None:
+        return "COLMAP registered no images"
+    registered = reconstruction.num_reg_images()
+    if registered < max(2, min_fraction * num_images):
+        return f"COLMAP registered only {registered} of {num_images} images"
+    return None
+
+
+def camera_record(camera: pycolmap.Camera) -> dict:
+    """A camera as result.json records it: model, size and parameters in COLMAP's convention
+    (principal point with the top-left pixel centre at (0.5, 0.5); SIMPLE_RADIAL: f, cx, cy, k)."""
+    return {"model": camera.model.name, "width": int(camera.width), "height": int(camera.height),
+            "params": [float(v) for v in camera.params]}
+
+
+def is_pinhole(reconstruction: pycolmap.Reconstruction) -> bool:
+    """Whether every camera of the model is free of distortion terms (used as it is)."""
+    return all(camera.model.name in PINHOLE_MODELS for camera in reconstruction.cameras.values())
+
+
+@dataclasses.dataclass(frozen=True)
+class Undistorted:
+    """A reconstruction ready for the pinhole warp.
+
+    Attributes:
+        reconstruction: the PINHOLE model (the input itself when it was pinhole already).
+        image_dir: where its images are: the input folder, or <output_dir>/images.
+        cameras: per camera of the input, `camera_record` of it and, under "undistorted", of the
+            PINHOLE camera its images were resampled to (None when used as it was).
+    """
+
+    reconstruction: pycolmap.Reconstruction
+    image_dir: Path
+    cameras: list
+
+    @property
+    def resampled(self) -> bool:
+        return any(camera["undistorted"] is not None for camera in self.cameras)
+
+
+def undistort(reconstruction: pycolmap.Reconstruction, image_dir: str | os.PathLike,
+              output_dir: str | os.PathLike) -> Undistorted:
+    """The reconstruction with PINHOLE cameras: a pinhole one as it is, any other undistorted.
+
+    Undistortion is COLMAP's (`pycolmap.undistort_images`): every registered image is resampled
+    to a PINHOLE camera of the same focal length, cropped so that no pixel is blank (the size
+    changes), into <output_dir>/images under its own name; the model with the re-mapped 2-D
+    points is <output_dir>/sparse. Poses and 3-D points are unchanged, so are the depths.
+
+    Args:
+        reconstruction: from `reconstruct` or `read_model`.
+        image_dir: the folder its image names are relative to.
+        output_dir: replaced (a stale one from an earlier run is removed first).
+
+    Raises:
+        FormatError: when COLMAP wrote no model (an image it could not read).
+    """
+    image_dir, output_dir = Path(image_dir), Path(output_dir)
+    if output_dir.exists():
+        shutil.rmtree(output_dir)
+    if is_pinhole(reconstruction):
+        cameras = [camera_record(c) | {"undistorted": None} for _, c in sorted(reconstruction.cameras.items())]
+        return Undistorted(reconstruction, image_dir, cameras)
+    output_dir.mkdir(parents=True)
+    names = [reconstruction.image(i).name for i in sorted(reconstruction.reg_image_ids())]
+    present = [name for name in names if (image_dir / name).is_file()]  # an absent one is dropped later
+    if not present:
+        raise FormatError(f"{image_dir}: none of the model's {len(names)} registered images is there")
+    with tempfile.TemporaryDirectory(dir=output_dir) as distorted:
+        reconstruction.write(distorted)
+        pycolmap.undistort_images(output_dir, distorted, image_dir, image_names=present, num_threads=num_threads)
+    for extra in ("stereo", "run-colmap-geometric.sh", "run-colmap-photometric.sh"):  # for dense MVS only
+        path = output_dir / extra
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+    undistorted = read_model(output_dir / "sparse")
+    cameras = [camera_record(camera) | {"undistorted": camera_record(undistorted.camera(camera_id))}
+               for camera_id, camera in sorted(reconstruction.cameras.items())]
+    return Undistorted(undistorted, output_dir / "images", cameras)
+
+
 def sparse_views(reconstruction: pycolmap.Reconstruction) -> dict[str, SparseView]:
     """Every registered image with the camera-space depths of the points it observes.
 
-    Lens distortion of an estimated SIMPLE_RADIAL camera is ignored (K only): the
-    warp is pinhole. Give the intrinsics to `reconstruct` to get a PINHOLE model.
+    The cameras must be pinhole (`undistort` first): K is all the warp knows of them.
 
     Raises:
+        InputError: for a camera with distortion terms (the warp would misplace its pixels).
         FormatError: for a model that refers to missing points or cameras, or whose image
             names are not UTF-8 (an imported model that pycolmap read without complaint).
     """
+    if not is_pinhole(reconstruction):
+        models = sorted({camera.model.name for camera in reconstruction.cameras.values()} - set(PINHOLE_MODELS))
+        raise InputError(f"a model with {', '.join(models)} cameras: undistort it first (`undistort`)")
     try:
         return _sparse_views(reconstruction)
     except (KeyError, IndexError, UnicodeDecodeError, RuntimeError, ValueError) as error:

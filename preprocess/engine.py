@@ -1,30 +1,26 @@
 """The execution engine of the preprocessing jobs: one unit of work per element of an Apache Beam pipeline.
 
 A unit is a scene (a frame folder, a video, a Mannequin Challenge clip) or a KITTI drive. Each
-unit runs in a child process of its own (`run_isolated`), so a unit that raises, hangs past
---unit_timeout_s or crashes its process (a segfault in a native library) is recorded as failed
-with its reason while the others finish. The child writes the unit's result.json atomically,
-exactly as the sequential runner did, so a rerun skips the finished units and redoes the others,
-and a job killed mid-run loses at most the units in flight. The driver then merges every result
-into manifest.json and report.json (`preprocess.runner.write_outputs`).
+unit runs in a child process of its own (`preprocess.unit_process.run_isolated`), so a unit that
+raises, hangs past --unit_timeout_s or crashes its process (a segfault in a native library) is
+recorded as failed with its reason while the others finish. The child writes the unit's
+result.json atomically, exactly as the sequential runner did, so a rerun skips the finished units
+and redoes the others, and a job killed mid-run loses at most the units in flight. The driver then
+merges every result into manifest.json and report.json (`preprocess.runner.write_outputs`).
 
 By default the pipeline runs on Beam's DirectRunner with --num_workers worker processes on this
 machine; any Beam pipeline option (`--runner=DataflowRunner --project=...`, `--runner=FlinkRunner`)
 given on the command line goes to Beam unchanged (`preprocess.beam_options.split_beam_args`).
 --num_workers=0 runs the units in this process, one after the other, without Beam (for a debugger).
 
-A child process rebuilds the job's flags from their serialized values (`JobSpec.flag_args`), so
-the unit functions read FLAGS as they do in one process.
+Each result.json records the settings that shape it; a rerun with another value of one of them
+redoes those units (`preprocess.scene_settings`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import multiprocessing
 import os
-import shutil
-import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -36,17 +32,16 @@ from absl import flags, logging
 from preprocess import storage
 from preprocess.beam_options import beam_plugins, check_runner, import_quietly, is_plugin_option, split_beam_args
 from preprocess.runner import (
-    ERROR_LOG,
     MANIFEST_FILE,
     REPORT_FILE,
     RESULT_FILE,
     SceneResult,
     load_finished,
     read_result,
-    run_one,
     write_outputs,
-    write_result,
 )
+from preprocess.scene_settings import redo_changed, result_settings
+from preprocess.unit_process import JobSpec, result_path, run_inline, run_isolated
 from rmd_tf import cli
 from rmd_tf.config_flags import setting
 
@@ -85,33 +80,12 @@ class EngineSettings:
         return self.threads_per_unit or max(1, (os.cpu_count() or 1) // max(1, self.num_workers))
 
 
-@dataclasses.dataclass(frozen=True)
-class JobSpec:
-    """What a worker needs to run one unit of the job: picklable, no open resources.
-
-    Attributes:
-        app_module: the app's module; its `define_flags()` defines the flags `flag_args` sets.
-        flag_args: the app's own flags as `--name=value`, as the driver parsed them.
-        process: the name of the app module's function (unit name, unit folder, payload) -> SceneResult
-            (a name, not the function: a worker imports the module, whatever `__main__` is there).
-        output_dir: the job's output folder (units write <output_dir>/scenes/<unit>/), local or
-            remote (`preprocess.storage`).
-        timeout_s: --unit_timeout_s (0: none).
-        threads: the threads a unit may use (`EngineSettings.unit_threads`).
-        plugins: modules every process imports first (Beam's --beam_plugins).
-    """
-
-    app_module: str
-    flag_args: tuple[str, ...]
-    process: str
-    output_dir: str
-    timeout_s: float = 0.0
-    threads: int = 0
-    plugins: tuple[str, ...] = ()
-
-
-def job_spec(app_module: str, process: str, output_dir: str | Path, settings: EngineSettings) -> JobSpec:
+def job_spec(app_module: str, process: str, output_dir: str | Path, settings: EngineSettings,
+             unit_settings: dict | None = None) -> JobSpec:
     """The JobSpec of the running app, its flags (`rmd_tf.cli.defined_flags`) as parsed here.
+
+    Args:
+        unit_settings: what each result.json records (default: `result_settings()`).
 
     Raises:
         InputError: for a --runner Beam does not have (`beam_options.check_runner`).
@@ -120,7 +94,8 @@ def job_spec(app_module: str, process: str, output_dir: str | Path, settings: En
     flag_args = [line for name in cli.defined_flags if FLAGS[name].value is not None
                  for line in FLAGS[name].serialize().splitlines() if line]
     return JobSpec(app_module, tuple(flag_args), process, os.fspath(output_dir), settings.unit_timeout_s,
-                   settings.unit_threads(), tuple(PLUGINS))
+                   settings.unit_threads(), tuple(PLUGINS),
+                   result_settings() if unit_settings is None else unit_settings)
 
 
 def keep_beam_args(argv: list[str]) -> list[str]:
@@ -132,104 +107,6 @@ def keep_beam_args(argv: list[str]) -> list[str]:
     PLUGINS[:] = beam_plugins(BEAM_ARGS)
     storage.import_plugins(PLUGINS)
     return kept
-
-
-# --------------------------------------------------------------- one unit
-def unit_dir(output_dir: str | os.PathLike, name: str) -> str:
-    """<output_dir>/scenes/<name>: the folder of unit `name` of a job (local or remote)."""
-    return storage.join(output_dir, "scenes", name)
-
-
-def result_path(output_dir: str | os.PathLike, name: str) -> str:
-    """The result.json of unit `name` of a job; a done one makes a rerun skip the unit."""
-    return storage.join(unit_dir(output_dir, name), RESULT_FILE)
-
-
-def limit_threads(threads: int) -> None:
-    """At most `threads` threads in OpenCV and COLMAP for the units of this process (0: no limit)."""
-    if threads > 0:
-        import cv2  # noqa: PLC0415
-
-        from preprocess import colmap  # noqa: PLC0415
-
-        cv2.setNumThreads(threads)
-        colmap.num_threads = threads
-
-
-def _bound(module, process: str, payload: Any):
-    """The app's unit function `process` as `runner.run_one` calls it: (unit name, unit folder)."""
-    return lambda name, unit_dir: getattr(module, process)(name, unit_dir, payload)
-
-
-def _child_main(job: JobSpec, name: str, payload: Any, work_dir: Path) -> None:
-    """The unit's own process: the job's flags, the unit in `work_dir`, its result.json there."""
-    storage.import_plugins(job.plugins)
-    limit_threads(job.threads)
-    module = importlib.import_module(job.app_module)
-    if not FLAGS.is_parsed():
-        module.define_flags()
-        FLAGS(["unit", *job.flag_args])
-    write_result(work_dir / RESULT_FILE, run_one(name, work_dir, _bound(module, job.process, payload)))
-
-
-class _WorkDir:
-    """The local folder a unit works in: its own folder for a local job; for a remote one a scratch
-    folder whose files are copied up afterwards, result.json last (`storage.upload_tree`)."""
-
-    def __init__(self, job: JobSpec, name: str):
-        self.remote = storage.is_remote(job.output_dir)
-        self.target = unit_dir(job.output_dir, name)
-        for stale in (RESULT_FILE, ERROR_LOG):  # from an earlier attempt that did not finish
-            storage.delete(storage.join(self.target, stale))
-        if self.remote:
-            self.path = Path(tempfile.mkdtemp(prefix=f"rmd_unit_{name[:40]}_"))
-        else:
-            self.path = storage.local(self.target)
-            self.path.mkdir(parents=True, exist_ok=True)
-
-    def finish(self) -> None:
-        if self.remote:
-            try:
-                storage.upload_tree(self.path, self.target, last=[RESULT_FILE])
-            finally:
-                shutil.rmtree(self.path, ignore_errors=True)
-
-
-def run_isolated(job: JobSpec, name: str, payload: Any) -> str:
-    """Runs one unit in a child process; returns its status. Always leaves a result.json behind."""
-    work = _WorkDir(job, name)
-    try:
-        child = multiprocessing.get_context("spawn").Process(
-            target=_child_main, args=(job, name, payload, work.path), name=f"unit {name}")
-        child.start()
-        child.join(job.timeout_s or None)
-        if child.is_alive():
-            child.kill()
-            child.join()
-            write_result(work.path / RESULT_FILE, SceneResult(
-                name, status="failed", reason=f"timed out after {job.timeout_s:g} s (--unit_timeout_s)"))
-        elif not (work.path / RESULT_FILE).is_file():
-            code = child.exitcode
-            how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
-            write_result(work.path / RESULT_FILE, SceneResult(
-                name, status="failed", reason=f"the unit's process ended with {how} before writing its result"))
-        result = load_finished(work.path / RESULT_FILE)
-    finally:
-        work.finish()
-    return "done" if result is not None else "failed"
-
-
-def _run_inline(job: JobSpec, name: str, payload: Any) -> str:
-    """--num_workers=0: the unit in this process (no isolation, no timeout; for a debugger)."""
-    limit_threads(job.threads)
-    work = _WorkDir(job, name)
-    try:
-        module = importlib.import_module(job.app_module)
-        result = run_one(name, work.path, _bound(module, job.process, payload))
-        write_result(work.path / RESULT_FILE, result)
-    finally:
-        work.finish()
-    return result.status
 
 
 # ------------------------------------------------------------------ Beam
@@ -320,6 +197,7 @@ def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: Engin
     """
     output_dir = job.output_dir
     earlier = {name: load_finished(result_path(output_dir, name)) for name in units}
+    redo_changed(earlier, job.result_settings)
     pending = [(name, payload) for name, payload in units.items() if earlier[name] is None]
     for name in units:
         if earlier[name] is not None:
@@ -334,7 +212,7 @@ def run_units(units: dict[str, Any], job: JobSpec, dataset: str, settings: Engin
             beam_args = list(beam_args or BEAM_ARGS)
             if settings.num_workers == 0 and all(is_plugin_option(a) for a in beam_args):
                 for name, payload in pending:
-                    logging.info("%s: %s", name, _run_inline(job, name, payload))
+                    logging.info("%s: %s", name, run_inline(job, name, payload))
             else:
                 _run_on_beam(job, pending, settings, beam_args)
         finally:

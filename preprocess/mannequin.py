@@ -15,9 +15,12 @@ other frames are processed and the job exits 1.
 Mannequin data set), off-the-shelf SFM method COLMAP is used to solve for camera calibration
 and sparse correspondences between views") runs COLMAP on each clip: features, sequential
 matching, the global mapper; K, poses and sparse points (so μ) all come from that
-reconstruction, in the clip's own scale. --poses=released keeps the released intrinsics and
-poses instead and triangulates SIFT matches between frames `--triangulation_gap` apart
-(faster, no mapping; the released poses fix the scale). The old --full_sfm still works
+reconstruction, in the clip's own scale. COLMAP estimates a SIMPLE_RADIAL camera, so the
+frames are undistorted to PINHOLE into <output_dir>/scenes/<clip>/undistorted/images, which
+the manifest names (`preprocess.colmap.undistort`); a clip whose reconstruction registers
+fewer than --min_registered_fraction of its frames fails, as in rmd-sfm. --poses=released
+keeps the released intrinsics and poses instead and triangulates SIFT matches between frames
+`--triangulation_gap` apart (faster, no mapping; the released poses fix the scale). The old --full_sfm still works
 (true: colmap, false: released). <output_dir>/frames links to --frames_dir.
 """
 
@@ -31,7 +34,7 @@ from absl import flags, logging
 
 from preprocess import colmap, shared_flags, storage
 from preprocess.pairs import scene_result
-from preprocess import engine
+from preprocess import engine, scene_settings
 from preprocess.runner import SceneResult, exit_status, link_root, missing_reason
 from preprocess.triangulation import calibrated_pair_points
 from rmd_tf.cli import run_app
@@ -71,6 +74,7 @@ def define_flags() -> None:
     flags.DEFINE_float("max_epipolar_px", 2.0, "Matches further from their epipolar line are dropped.",
                        lower_bound=0.0)
     shared_flags.define_output_flags("mannequin")
+    shared_flags.define_colmap_flags()
     shared_flags.define_median_depth_flags()
     shared_flags.define_engine_flags()
     shared_flags.define_pair_flags()
@@ -143,14 +147,21 @@ def poses_setting() -> str:
     return "colmap" if FLAGS.full_sfm else "released"
 
 
-def sfm_clip(clip_frames_: list[Frame], frame_dir: Path, scene_dir: Path) -> list:
-    """COLMAP on the clip's frames: it estimates the camera (one per clip) as well as the poses."""
+def sfm_clip(clip_frames_: list[Frame], frame_dir: Path,
+             scene_dir: Path) -> tuple[colmap.Undistorted | None, str]:
+    """COLMAP on the clip's frames: it estimates the camera (one per clip) as well as the poses.
+
+    Returns:
+        The reconstruction undistorted to PINHOLE (None when refused) and why it was refused
+        (`colmap.registration_failure`; empty when kept).
+    """
     reconstruction = colmap.reconstruct(
         frame_dir, scene_dir / "colmap", [f.name for f in clip_frames_], K=None, sequential=True
     )
-    if reconstruction is None:
-        return []
-    return list(colmap.sparse_views(reconstruction).values())
+    failure = colmap.registration_failure(reconstruction, len(clip_frames_), FLAGS.min_registered_fraction)
+    if failure:
+        return None, failure
+    return colmap.undistort(reconstruction, frame_dir, scene_dir / colmap.UNDISTORTED_DIR), ""
 
 
 def process_clip(scene: str, scene_dir: Path, clip_path: Path | str) -> SceneResult:
@@ -162,16 +173,34 @@ def process_clip(scene: str, scene_dir: Path, clip_path: Path | str) -> SceneRes
 
 def _process_local_clip(scene: str, scene_dir: Path, clip_path: Path, frame_dir: Path) -> SceneResult:
     known, missing = clip_frames(clip_path, frame_dir)
-    views = sfm_clip(known, frame_dir, scene_dir) if poses_setting() == "colmap" else triangulate_clip(known, frame_dir)
+    prefix, cameras = f"{LINK_NAME}/{scene}", []
+    if poses_setting() == "colmap":
+        pinhole, failure = sfm_clip(known, frame_dir, scene_dir)
+        if pinhole is None:
+            result = SceneResult(scene, "failed", failure, num_images=len(known))
+            _add_missing(result, scene, missing)
+            return result
+        views = list(colmap.sparse_views(pinhole.reconstruction).values())
+        cameras = pinhole.cameras
+        if pinhole.resampled:
+            prefix = f"scenes/{scene}/{colmap.UNDISTORTED_DIR}/images"
+    else:
+        views = triangulate_clip(known, frame_dir)
     by_name = {view.name: view for view in views}
     result, _ = scene_result(
-        scene, FLAGS.dataset, [f.name for f in known], by_name, f"{LINK_NAME}/{scene}",
+        scene, FLAGS.dataset, [f.name for f in known], by_name, prefix,
         shared_flags.pair_criteria(), FLAGS.min_points, FLAGS.max_reprojection_error,
     )
+    result.cameras = cameras
+    _add_missing(result, scene, missing)
+    return result
+
+
+def _add_missing(result: SceneResult, scene: str, missing: list[int]) -> None:
+    """The clip's txt lines without a frame, as dropped images of `result`."""
     for timestamp in missing:  # named by the clip's txt file, absent from its frames
         result.dropped[f"{timestamp}.*"] = missing_reason(storage.join(FLAGS.frames_dir, scene, f"{timestamp}.*"))
     result.num_images += len(missing)
-    return result
 
 
 def clip_files(clips_dir: str) -> dict[str, Path | str]:
@@ -185,7 +214,9 @@ def clip_files(clips_dir: str) -> dict[str, Path | str]:
 def main(argv) -> int:
     del argv
     settings = shared_flags.engine_settings()
-    job = engine.job_spec("preprocess.mannequin", "process_clip", FLAGS.output_dir, settings)
+    # --full_sfm is recorded as the --poses it means, so that either spelling redoes the same clips
+    unit_settings = scene_settings.result_settings({"full_sfm": None, "poses": poses_setting()})
+    job = engine.job_spec("preprocess.mannequin", "process_clip", FLAGS.output_dir, settings, unit_settings)
     by_scene = clip_files(FLAGS.clips_dir)
     if not by_scene:
         raise FormatError(f"{FLAGS.clips_dir}: no clip txt files")

@@ -61,6 +61,11 @@ class SceneResult:
         pairs: the scene's manifest records (image paths relative to the output folder).
         views: the scene's manifest views with their candidate partners (version 2; empty for
             stereo data), partners as positions among this result's views of the scene.
+        cameras: for a COLMAP scene, each camera's model, size and parameters (distortion terms
+            included) and the PINHOLE camera its images were undistorted to
+            (`preprocess.colmap.Undistorted.cameras`); empty otherwise.
+        settings: the job's settings that shape the result (`preprocess.scene_settings.result_settings`);
+            a rerun with other values redoes the scene. Empty in results written before.
     """
 
     scene: str
@@ -72,6 +77,8 @@ class SceneResult:
     num_points: dict = dataclasses.field(default_factory=dict)
     pairs: list = dataclasses.field(default_factory=list)
     views: list = dataclasses.field(default_factory=list)
+    cameras: list = dataclasses.field(default_factory=list)
+    settings: dict = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         """The result as the JSON object of result.json; `pairs` and `views` as in a manifest.
@@ -254,7 +261,7 @@ def write_outputs(output_dir: str | os.PathLike, results: list[SceneResult], dat
         "views": len(views) if pairs else 0,
         "manifest": MANIFEST_FILE if pairs else None,
         "per_scene": [
-            {key: value for key, value in r.to_json().items() if key not in ("pairs", "views")}
+            {key: value for key, value in r.to_json().items() if key not in ("pairs", "views", "settings")}
             | {"pairs": len(r.pairs), "views": len(r.views)}
             for r in results
         ],

@@ -6,7 +6,11 @@
 Each sub-folder of images and each video under --input_dir is a scene. Frames
 are copied into <output_dir>/scenes/<scene>/images at the working size; COLMAP
 runs on the copies (or an existing model is imported with --import_model);
-each registered image gets μ, the median depth of the sparse points it sees;
+a model whose cameras distort (COLMAP's SIMPLE_RADIAL when --intrinsics is not
+given) has its images undistorted to PINHOLE cameras into
+<output_dir>/scenes/<scene>/undistorted/ (`preprocess.colmap.undistort`), and the
+manifest names those images; each registered image gets μ, the median depth of
+the sparse points it sees;
 pairs are chosen, and each view's candidate partners listed (the manifest's
 views), per `preprocess.pairs`. See WORKSPACE.md for the outputs. An image of an
 imported model that is not among the scene's frames is dropped as missing (exit 1).
@@ -49,12 +53,11 @@ def define_flags() -> None:
     flags.DEFINE_string("import_model", "",
                         "Path, relative to each scene's input folder, of an existing COLMAP sparse "
                         "model (cameras/images/points3D .bin or .txt) to import instead of running SfM.")
-    flags.DEFINE_float("min_registered_fraction", 0.5,
-                       "A scene whose reconstruction registers fewer of its frames fails.", lower_bound=0.0, upper_bound=1.0)
     flags.DEFINE_enum("mapper", "global", ["global", "incremental"],
                       "COLMAP mapper: global (GLOMAP; reliable on street scenes) or incremental.")
     flags.DEFINE_integer("seed", 0, "COLMAP's random seed.")
     shared_flags.define_output_flags("sfm")
+    shared_flags.define_colmap_flags()
     shared_flags.define_median_depth_flags()
     shared_flags.define_engine_flags()
     shared_flags.define_pair_flags()
@@ -119,11 +122,15 @@ def views_to_result(
     views: dict[str, colmap.SparseView],
     dataset: str,
     criteria: PairCriteria,
+    image_prefix: str,
 ) -> SceneResult:
-    """The scene's μ, dropped images, pairs and views (`preprocess.pairs.scene_result`); writes views.json."""
+    """The scene's μ, dropped images, pairs and views (`preprocess.pairs.scene_result`); writes views.json.
+
+    Args:
+        image_prefix: the folder of the images the views were taken from, relative to the manifest.
+    """
     result, medians = scene_result(
-        scene, dataset, names, views, f"scenes/{scene}/{IMAGES_DIR}", criteria,
-        FLAGS.min_points, FLAGS.max_reprojection_error,
+        scene, dataset, names, views, image_prefix, criteria, FLAGS.min_points, FLAGS.max_reprojection_error,
     )
     write_views(scene_dir / VIEWS_FILE, [views[name] for name in names if name in views], medians)
     return result
@@ -176,19 +183,16 @@ def _process_local_scene(scene: str, scene_dir: Path, source: Path) -> SceneResu
             seed=FLAGS.seed,
             mapper=FLAGS.mapper,
         )
-    if reconstruction is None:
-        return SceneResult(scene, "failed", "COLMAP registered no images", num_images=len(names))
-    registered = reconstruction.num_reg_images()
-    if registered < max(2, FLAGS.min_registered_fraction * len(names)):
-        return SceneResult(
-            scene,
-            "failed",
-            f"COLMAP registered only {registered} of {len(names)} images",
-            num_images=len(names),
-        )
-    views = colmap.sparse_views(reconstruction)
-    result = views_to_result(scene, scene_dir, names, views, FLAGS.dataset, shared_flags.pair_criteria())
-    for name in sorted(set(views) - set(names)):  # an imported model's image absent from the scene's frames
+    failure = colmap.registration_failure(reconstruction, len(names), FLAGS.min_registered_fraction)
+    if failure:
+        return SceneResult(scene, "failed", failure, num_images=len(names))
+    pinhole = colmap.undistort(reconstruction, images_dir, scene_dir / colmap.UNDISTORTED_DIR)
+    views = colmap.sparse_views(pinhole.reconstruction)
+    prefix = f"scenes/{scene}/{colmap.UNDISTORTED_DIR}/images" if pinhole.resampled else f"scenes/{scene}/{IMAGES_DIR}"
+    result = views_to_result(scene, scene_dir, names, views, FLAGS.dataset, shared_flags.pair_criteria(), prefix)
+    result.cameras = pinhole.cameras
+    registered = {reconstruction.image(i).name for i in reconstruction.reg_image_ids()}
+    for name in sorted(registered - set(names)):  # an imported model's image absent from the scene's frames
         result.dropped[name] = missing_reason(str(source / name))
         result.num_images += 1
     return result

@@ -46,6 +46,13 @@ def define_output_flags(default_dataset: str) -> None:
                  "Data-set name written into the manifest and every record.")
 
 
+def define_colmap_flags() -> None:
+    """--min_registered_fraction, of the apps that run COLMAP on a scene's frames."""
+    _define_once(flags.DEFINE_float, "min_registered_fraction", 0.5,
+                 "A scene whose COLMAP reconstruction registers fewer of its frames fails (report.json's "
+                 "scenes_failed: 'COLMAP registered only N of M images').", lower_bound=0.0, upper_bound=1.0)
+
+
 def define_median_depth_flags() -> None:
     """--min_points and --max_reprojection_error (read as FLAGS.min_points, ...)."""
     config_flags.define_flags(MedianDepthSettings, FLAGS, skip_defined=True)

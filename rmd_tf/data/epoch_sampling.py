@@ -63,8 +63,10 @@ def epoch_pairs(epoch: tf.Tensor, table: ViewTable, views_per_scene: int | None,
     "pairs": the pair records of `epoch_indices` (every pair once, or k pairs per scene); with
     V > 2 the views after the second repeat view 2 (padding: `VALID_VIEWS` marks them).
     "views": k views per scene (`epoch_indices` over the views that have a partner), each
-    with V - 1 of its candidate partners drawn uniformly (distinct while it has enough, then
-    with replacement), afresh every epoch.
+    with V - 1 partners drawn afresh every epoch: with V = 2 one of its candidates, uniformly;
+    with V > 2 the partners meet the pair criterion with each other too (`_mutual_partners`), so
+    that every pair of the sample's views is a candidate pair. A slot no candidate can fill repeats
+    view 2: padding, which `VALID_VIEWS` marks and the loss leaves out.
     """
     if table.sampling == PAIRS:
         pairs = epoch_indices(epoch, table.group_scene, views_per_scene, shuffle, seed)
@@ -79,36 +81,53 @@ def epoch_pairs(epoch: tf.Tensor, table: ViewTable, views_per_scene: int | None,
         draw = tf.random.stateless_uniform(tf.shape(first), partner_seed, alg=RNG_ALGORITHM)
         slot = tf.minimum(tf.cast(draw * tf.cast(count, tf.float32), tf.int32), count - 1)
         return tf.stack([first, tf.gather(table.partners, start + slot)], axis=1)
-    slots = _distinct_slots(count, views_per_sample - 1, partner_seed)
-    return tf.concat([first[:, None], tf.gather(table.partners, start[:, None] + slots)], axis=1)
+    return tf.concat([first[:, None], _mutual_partners(table, first, views_per_sample - 1, partner_seed)], axis=1)
 
 
-def _distinct_slots(count: tf.Tensor, draws: int, seed: tf.Tensor) -> tf.Tensor:
-    """`draws` slots in [0, count) per element [M, draws]: distinct while count allows, the rest
-    drawn with replacement.
+def _mutual_partners(table: ViewTable, first: tf.Tensor, draws: int, seed: tf.Tensor) -> tf.Tensor:
+    """`draws` partners [M, draws] of each view `first` [M] that are also partners of each other.
 
-    Draw m picks uniformly among the count - m slots not taken yet (the m-th smallest free slot
-    is found by stepping past the taken ones in increasing order).
+    Draw m picks uniformly among the candidates of view 1 that are candidates of every partner
+    drawn before it (the candidates they share) and not drawn yet. Where none is left (a scene
+    too small or too sparse for V mutually valid views) the slot repeats the first partner: a
+    padding view, never a pair that fails the criterion.
     """
-    u = tf.random.stateless_uniform(tf.stack([tf.shape(count)[0], draws]), seed, alg=RNG_ALGORITHM)
+    padded, edges = _partner_matrix(table)
+    candidates = tf.gather(padded, first)  # [M, P], -1 beyond a view's candidates
+    keys = tf.random.stateless_uniform(tf.stack([tf.shape(first)[0], draws, padded.shape[1]]), seed,
+                                       alg=RNG_ALGORITHM)
+    free = candidates >= 0
     taken = []
     for m in range(draws):
-        free = tf.maximum(count - m, 1)
-        pick = tf.minimum(tf.cast(u[:, m] * tf.cast(free, tf.float32), tf.int32), free - 1)
-        if m > 0:
-            for earlier in _sorted_slots(taken):
-                pick = tf.where(pick >= earlier, pick + 1, pick)
-        # beyond the candidates: with replacement
-        pick = tf.where(count > m, pick, tf.minimum(tf.cast(u[:, m] * tf.cast(count, tf.float32), tf.int32),
-                                                    count - 1))
+        pick = tf.gather(candidates, tf.argmax(tf.where(free, keys[:, m], -1.0), axis=1), batch_dims=1)
+        pick = tf.where(tf.reduce_any(free, axis=1), pick, taken[0]) if taken else pick
         taken.append(pick)
+        # both ways: a hand-written manifest's lists need not be symmetric, preprocessing's are
+        free &= (tf.not_equal(candidates, pick[:, None]) & _are_partners(edges, len(table), candidates, pick[:, None])
+                 & _are_partners(edges, len(table), pick[:, None], candidates))
     return tf.stack(taken, axis=1)
 
 
-def _sorted_slots(taken: list[tf.Tensor]) -> list[tf.Tensor]:
-    """The slots taken so far, per element in increasing order (a list of [M] tensors)."""
-    stacked = tf.sort(tf.stack(taken, axis=1), axis=1)
-    return [stacked[:, i] for i in range(len(taken))]
+def _partner_matrix(table: ViewTable) -> tuple[tf.Tensor, tf.Tensor]:
+    """Each row's candidates padded with -1 [N, P], and every candidate pair as a sorted key [E]."""
+    count, start = table.partner_count, table.partner_start
+    width = max(1, int(count.max()))
+    slot = np.arange(width)[None, :]
+    within = slot < count[:, None]
+    padded = np.full(within.shape, -1, np.int32)
+    padded[within] = table.partners[(start[:, None] + slot)[within]]
+    source = np.repeat(np.arange(len(count), dtype=np.int64), count)
+    edges = np.sort(source * len(count) + table.partners.astype(np.int64))
+    return tf.constant(padded), tf.constant(edges)
+
+
+def _are_partners(edges: tf.Tensor, rows: int, a: tf.Tensor, b: tf.Tensor) -> tf.Tensor:
+    """Whether b is a candidate of a, elementwise with broadcasting (False where a is -1)."""
+    key = tf.cast(a, tf.int64) * rows + tf.cast(b, tf.int64)
+    flat = tf.reshape(key, [-1])
+    at = tf.minimum(tf.searchsorted(edges, flat), tf.size(edges) - 1)
+    found = tf.reshape(tf.equal(tf.gather(edges, at), flat), tf.shape(key))
+    return found & (a >= 0)
 
 
 def _draw_per_scene(

@@ -137,7 +137,7 @@ def train_model(run_dir: Path, manifests: list[Path], config: TrainConfig,
     from rmd_tf.train.trainer import Trainer
 
     config = config_flags.override(config, manifests=[str(m) for m in manifests], model_dir=str(run_dir),
-                                   manifest_weights=list(weights or [1.0] * len(manifests)))
+                                   manifest_weights=list(weights or [1.0] * len(manifests)), manifest_mixing="weights")
     summary_path = run_dir / TRAINING_SUMMARY
     start = time.monotonic()
     trainer = Trainer(config)

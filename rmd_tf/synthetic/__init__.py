@@ -15,7 +15,7 @@ Two captures are offered, as in the paper's training data: calibrated stereo pai
 rotation and translation (Mannequin-Challenge-like).
 
 Modules, each importing only those above it:
-    raycast   pinhole cameras, pixel rays, nearest hits on rectangles
+    raycast   pinhole cameras (or COLMAP's SIMPLE_RADIAL lens, `radial_k1`), pixel rays, nearest hits
     textures  photographs and their quadrants, one distinct texture per surface
     scenes    Scene, Surface, CameraPath; rooms and streets drawn from a seed (`make_scene`)
     render    one view (`render`), `render_stereo_pair`, `render_sequence`

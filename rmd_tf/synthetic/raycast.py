@@ -79,13 +79,30 @@ def look_pose(centre: np.ndarray, yaw_deg: float, pitch_deg: float) -> np.ndarra
     return invert_pose(world_from_cam)
 
 
+def undistort_normalised(points: np.ndarray, radial_k1: float) -> np.ndarray:
+    """Inverts COLMAP's SIMPLE_RADIAL distortion: the (x, y) [2, M] whose x (1 + k1 r²) is `points`.
+
+    Newton's method on the radius, r + k1 r³ = r_d (monotone for k1 >= 0, and for the small
+    negative k1 of real lenses within the image).
+    """
+    if radial_k1 == 0.0:
+        return points
+    distorted = np.hypot(points[0], points[1])
+    radius = distorted.copy()
+    for _ in range(20):
+        radius -= (radius + radial_k1 * radius**3 - distorted) / (1.0 + 3.0 * radial_k1 * radius**2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(distorted > 0, radius / distorted, 1.0)
+    return points * scale
+
+
 def pixel_rays(
-    K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int, offsets
+    K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int, offsets, radial_k1: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """World ray directions [3, M] for the pixels' sample points, and the camera centre [3].
 
-    Directions are R^T K^-1 [u, v, 1]: camera z = 1 along each, so the ray
-    parameter of a hit is its z-depth.
+    Directions are R^T [x, y, 1] with (x, y) = K^-1 [u, v, 1], undistorted when `radial_k1` is
+    set: camera z = 1 along each, so the ray parameter of a hit is its z-depth.
 
     Args:
         K: intrinsics [3, 3] (integer pixel coordinates are pixel centres).
@@ -93,6 +110,8 @@ def pixel_rays(
         height, width: image size in pixels.
         offsets: sub-pixel offsets; each pixel gets len(offsets)² sample points
             (u + du, v + dv), pixel-major, so M = H * W * len(offsets)².
+        radial_k1: COLMAP's SIMPLE_RADIAL k (a lens whose pixel of the normalised point (x, y)
+            is K [x (1 + k1 r²), y (1 + k1 r²), 1], r² = x² + y²); 0: pinhole.
 
     Returns:
         directions: float32 [3, M]; centre: float64 [3].
@@ -103,7 +122,9 @@ def pixel_rays(
     vs = np.stack([s[1] for s in samples], -1).ravel()
     pixels = np.stack([us, vs, np.ones_like(us)])
     rotation, translation = cam_from_world[:3, :3], cam_from_world[:3, 3]
-    directions = rotation.T @ np.linalg.solve(K, pixels)
+    normalised = np.linalg.solve(K, pixels)
+    normalised[:2] = undistort_normalised(normalised[:2], radial_k1)
+    directions = rotation.T @ normalised
     centre = -rotation.T @ translation
     return directions.astype(np.float32), centre
 

@@ -60,6 +60,8 @@ class Sequence:
         cam_from_world: world -> camera poses [N, 4, 4];
             T_j_from_i = cam_from_world[j] @ inverse(cam_from_world[i]).
         kind, seed: what was rendered.
+        radial_k1: the lens' SIMPLE_RADIAL distortion (`raycast.pixel_rays`); 0: pinhole. The
+            depth of a pixel is the z of the point its distorted ray hits.
     """
 
     images: np.ndarray
@@ -68,6 +70,7 @@ class Sequence:
     cam_from_world: np.ndarray
     kind: str
     seed: int
+    radial_k1: float = 0.0
 
 
 def _texture_axes(surface: Surface) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -133,6 +136,7 @@ def render(
     height: int,
     width: int,
     supersampling: int = 2,
+    radial_k1: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Renders one view of a scene.
 
@@ -143,6 +147,7 @@ def render(
         height, width: image size in pixels.
         supersampling: the image averages supersampling x supersampling rays
             per pixel (anti-aliasing); depth always comes from the pixel centre.
+        radial_k1: lens distortion (`raycast.pixel_rays`); 0: pinhole.
 
     Returns:
         image: float32 RGB [H, W, 3] in [0, 1].
@@ -162,10 +167,10 @@ def render(
             f"K must be [3, 3] and cam_from_world [4, 4], got {K.shape}, {cam_from_world.shape}"
         )
 
-    directions, centre = pixel_rays(K, cam_from_world, height, width, [0.0])
+    directions, centre = pixel_rays(K, cam_from_world, height, width, [0.0], radial_k1)
     depth, _ = cast(scene.surfaces, centre, directions)
     offsets = (np.arange(supersampling) + 0.5) / supersampling - 0.5
-    directions, centre = pixel_rays(K, cam_from_world, height, width, offsets)
+    directions, centre = pixel_rays(K, cam_from_world, height, width, offsets, radial_k1)
     nearest, index = cast(scene.surfaces, centre, directions)
     if not (np.all(np.isfinite(depth)) and np.all(index >= 0)):
         raise InputError("some rays hit no surface: the camera is outside the scene")
@@ -217,7 +222,7 @@ def render_stereo_pair(
 
 
 def render_sequence(
-    kind: str, seed: int, num_frames: int = 12, height: int = 240, width: int = 320
+    kind: str, seed: int, num_frames: int = 12, height: int = 240, width: int = 320, radial_k1: float = 0.0
 ) -> Sequence:
     """Renders a moving-camera sequence (walk with pan and tilt) of a scene drawn from `seed`.
 
@@ -226,6 +231,8 @@ def render_sequence(
         seed: scene seed.
         num_frames: N >= 2 frames; long sequences walk slower to stay in free space.
         height, width: image size in pixels.
+        radial_k1: lens distortion of every frame (`raycast.pixel_rays`; phone and action
+            cameras: about 0.1-0.2); 0: pinhole.
 
     Returns:
         The rendered frames with their depth, intrinsics and poses.
@@ -238,7 +245,7 @@ def render_sequence(
     scene = make_scene(kind, seed)
     K = default_intrinsics(height, width)
     poses = np.stack([scene.path.cam_from_world(i, num_frames) for i in range(num_frames)])
-    views = [render(scene, K, pose, height, width) for pose in poses]
+    views = [render(scene, K, pose, height, width, radial_k1=radial_k1) for pose in poses]
     images = np.stack([image for image, _ in views])
     depths = np.stack([depth for _, depth in views])
-    return Sequence(images, depths, K, poses, kind, int(seed))
+    return Sequence(images, depths, K, poses, kind, int(seed), float(radial_k1))

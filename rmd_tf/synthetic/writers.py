@@ -59,7 +59,8 @@ def write_sequence(directory: str | Path, sequence: Sequence) -> Path:
         depths=tuple(sequence.depths),
         K=sequence.K,
         cam_from_world=tuple(sequence.cam_from_world),
-        metadata={"capture": "sequence", "kind": sequence.kind, "seed": sequence.seed},
+        metadata={"capture": "sequence", "kind": sequence.kind, "seed": sequence.seed,
+                  "radial_k1": sequence.radial_k1},
     )
 
 
@@ -93,7 +94,8 @@ def mannequin_clip_text(sequence: Sequence, url: str = "https://www.youtube.com/
 
     Frame i has timestamp i * MANNEQUIN_FRAME_INTERVAL_US, its intrinsics normalised by the
     image size (the principal point as continuous coordinates, (c + 0.5) / size), zero
-    distortion and its world -> camera pose [3, 4].
+    distortion (as the released clips; a distorted sequence's `radial_k1` is not written) and its
+    world -> camera pose [3, 4].
     """
     height, width = sequence.images.shape[1:3]
     K = sequence.K

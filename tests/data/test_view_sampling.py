@@ -3,8 +3,8 @@
 The paper samples 40 viewpoint images per Mannequin Challenge scene ("images are resampled for
 scenes that have a lower number of viewpoints"); rmd_tf draws them afresh each epoch (our
 reading, docs/paper_choices.md), and each drawn view is paired with
-a partner drawn from the views that meet the pair criterion. MC and KITTI are mixed as one
-set at their natural sizes.
+a partner drawn from the views that meet the pair criterion (with V > 2 views a sample, partners
+that meet it with each other too). MC and KITTI are mixed as one set at their natural sizes.
 """
 
 import collections
@@ -13,11 +13,14 @@ import logging
 
 import numpy as np
 import pytest
+import tensorflow as tf
 
 from rmd_tf import synthetic
 from rmd_tf.data import pipeline as pl
 from rmd_tf.data.manifest import Manifest, PairRecord, ViewRecord, write_manifest
+from rmd_tf.data.epoch_sampling import epoch_pairs
 from rmd_tf.data.manifest_validation import ManifestError
+from rmd_tf.data.view_tables import VIEWS, ViewTable
 from rmd_tf.errors import InputError
 from rmd_tf.geometry import relative_pose
 from rmd_tf.train.components import pairs_per_epoch
@@ -176,22 +179,65 @@ def drawn_rows(batch: dict, count: int) -> list[tuple[int, ...]]:
             for i in range(len(batch["median_depth1"]))]
 
 
-def test_three_views_are_view_1_and_two_distinct_candidates_with_their_poses(tmp_path):
+def test_three_views_are_view_1_and_two_candidates_that_are_candidates_of_each_other(tmp_path):
+    """Every two views of a sample meet the pair criterion (the pair view 2 - view 3 too); a slot
+    no shared candidate can fill repeats view 2 as padding (scene a's view 1 with partner 3)."""
     path, views = views_manifest(tmp_path)
-    batch = served(pl.make_dataset([path], config=config(views_per_scene=4, views_per_sample=3)), 6)
+    batch = served(pl.make_dataset([path], config=config(views_per_scene=4, views_per_sample=3)), 30)
     first_of_scene = {"a": 0, "b": 5, "c": 7}
+    seen = collections.Counter()
     for row, valid, T2, T3 in zip(drawn_rows(batch, 3), batch["view_valid"], batch["T_2_from_1"], batch["T_3_from_1"]):
         first, *others = row
         start = first_of_scene[views[first].scene]
-        assert all(other - start in views[first].partners for other in others)
-        if len(views[first].partners) >= 2:
+        candidates = [set(views[v].partners) for v in range(len(views))]
+        assert all(other - start in candidates[first] for other in others)
+        shared = {c for c in candidates[first] & candidates[others[0]] if others[0] in candidates[c]}
+        if shared:
             assert others[0] != others[1] and list(valid) == [1.0, 1.0, 1.0]
-        else:  # one candidate: drawn twice, the repeat is padding
+            assert others[1] - start in shared  # view 3 is a candidate of view 2 as well
+        else:  # no view fits both: view 2 repeated, the repeat is padding
             assert others[0] == others[1] and list(valid) == [1.0, 1.0, 0.0]
+        seen[(first, *sorted(others))] += 1
         for other, T in zip(others, (T2, T3)):
             np.testing.assert_allclose(T, relative_pose(views[other].cam_from_world, views[first].cam_from_world),
                                        atol=1e-6)
-    assert batch["image3"].shape == (24, HEIGHT, WIDTH, 3) and batch["K3"].shape == (24, 3, 3)
+    assert batch["image3"].shape == (120, HEIGHT, WIDTH, 3) and batch["K3"].shape == (120, 3, 3)
+    assert not seen[(1, 0, 3)] and not seen[(1, 2, 3)]  # a's view 3 is no candidate of views 0 and 2
+
+
+def scene_table(scenes=SCENES) -> ViewTable:
+    """The ViewTable of `scenes` (rows numbered across scenes), without images."""
+    lists, scene_of = [], []
+    for number, partner_lists in enumerate(scenes.values()):
+        first = len(lists)
+        lists += [[first + p for p in partners] for partners in partner_lists]
+        scene_of += [number] * len(partner_lists)
+    count = np.array([len(p) for p in lists], np.int32)
+    return ViewTable({"record": np.arange(len(lists), dtype=np.int32)}, VIEWS, np.array(scene_of, np.int32),
+                     (np.cumsum(count) - count).astype(np.int32), count,
+                     np.array([p for partners in lists for p in partners], np.int32))
+
+
+@pytest.mark.parametrize("views_per_sample", [3, 4])
+def test_v_views_are_drawn_from_the_candidates_they_share_and_padded_where_none_is_left(views_per_sample):
+    table = scene_table({"a": SCENES["a"], "e": [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]})  # e: all pairs valid
+    candidates = [set(table.partners[s:s + c]) for s, c in zip(table.partner_start, table.partner_count)]
+    seed = tf.constant([0, 1], tf.int64)
+    samples = collections.Counter()
+    for epoch in range(60):
+        for row in epoch_pairs(tf.constant(epoch, tf.int64), table, 4, True, seed, views_per_sample).numpy():
+            first, second, *rest = row.tolist()
+            views = [first, second] + [v for v in rest if v != second]  # a repeat of view 2 is padding
+            assert len(set(views)) == len(views)
+            assert all(b in candidates[first] for b in views[1:])
+            assert all(b in candidates[a] for a in views[1:] for b in views[1:] if a != b)
+            if len(views) < views_per_sample:  # padded only where no view fits all drawn ones
+                assert not {c for c in candidates[first] - set(views)
+                            if all(c in candidates[v] and v in candidates[c] for v in views[1:])}
+            samples[(first, frozenset(views))] += 1
+    assert samples[(1, frozenset({1, 0, 2}))] and samples[(1, frozenset({1, 3}))]  # a's view 1: both ways
+    e_full = [views for (_, views), n in samples.items() if min(views) >= 5]
+    assert all(len(views) == views_per_sample for views in e_full)  # e never needs padding
 
 
 def test_a_stereo_pair_among_three_views_keeps_two_and_pads_the_third(tmp_path):
