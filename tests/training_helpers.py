@@ -9,9 +9,12 @@ from rmd_tf.data.manifest import read_manifest
 from rmd_tf.evaluation.metrics import evaluate_image
 from rmd_tf.image_io import read_rgb
 from rmd_tf.losses import LossConfig
+from rmd_tf.model.depth_net import HEAD_STDDEV
+from rmd_tf.model.fused_batch_norm import FusedBatchNormalization
 from rmd_tf.synthetic import ground_truth_depth
 from rmd_tf.train.config import TrainConfig
 from rmd_tf.train.step import compute_loss
+from rmd_tf.train.trainer import Trainer
 
 HEIGHT, WIDTH = 96, 128
 
@@ -44,6 +47,23 @@ def tiny_config(manifest, model_dir, **changes) -> TrainConfig:
     return override(TrainConfig(), **settings)
 
 
+def small_depthnet() -> keras.Model:
+    """Relative depth at 1, 1/2, 1/4 and 1/8 resolution from conv + batch norm + ReLU blocks.
+
+    A stand-in for the ResNet50 U-Net where a test checks the step, not the network (tracing
+    ResNet50 costs 30-60 s on 2 cores), with its kinds of layer: fused batch norm, and depth heads
+    in float32 (under mixed precision the outputs and the loss are float32) that start near zero.
+    """
+    images = keras.Input((None, None, 3))
+    x, depths = images, []
+    for level in range(4):
+        x = keras.layers.Conv2D(8, 3, strides=1 if level == 0 else 2, padding="same", use_bias=False)(x)
+        x = keras.layers.ReLU()(FusedBatchNormalization()(x))
+        head = keras.initializers.RandomNormal(stddev=HEAD_STDDEV)
+        depths.append(keras.layers.Conv2D(1, 3, padding="same", kernel_initializer=head, dtype="float32")(x))
+    return keras.Model(images, depths)
+
+
 def manifest_batch(manifest_path) -> dict:
     """Every pair of a synthetic manifest as one batch (images stored at the training size)."""
     manifest = read_manifest(manifest_path)
@@ -71,3 +91,22 @@ def evaluate(model: keras.Model, manifest_path, training: bool = False) -> dict:
         for i, r in enumerate(manifest.pairs)
     ]
     return {"photometric": float(np.mean(result.terms["photometric/scale1"])), "abs_rel": float(np.mean(abs_rel))}
+
+
+def stop_after(trainer: Trainer, steps: int) -> Trainer:
+    """Makes `trainer` stop after `steps` steps, as SIGTERM would (checkpoint, then exit)."""
+    build = trainer._build
+
+    def build_then_wrap():
+        build()
+        step_fn = trainer.step_fn
+
+        def counted(batch):
+            logs = step_fn(batch)
+            trainer.stop_requested = trainer.step >= steps
+            return logs
+
+        trainer.step_fn = counted
+
+    trainer._build = build_then_wrap
+    return trainer

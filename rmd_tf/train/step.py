@@ -121,7 +121,9 @@ def _all_finite(tensors) -> tf.Tensor:
 
 
 class TrainStep:
-    """A compiled training step; a bad batch or a non-finite loss or gradient changes no variable.
+    """A compiled training step; a bad batch or a non-finite loss or gradient changes no variable
+    (but the loss scale: a LossScaleOptimizer halves it when the scaled gradients overflow), and
+    the step returns "finite" False.
 
     Works under any `tf.distribute` strategy (build the model and optimizer in
     its scope): each replica computes the loss of its part of the batch and
@@ -226,10 +228,8 @@ class TrainStep:
         logs = {name: total(value) for name, value in logs.items()}
         variables = model.trainable_variables
         loss_scaled = isinstance(optimizer, keras.optimizers.LossScaleOptimizer)
-        # With loss scaling an overflowing gradient is normal: the optimizer
-        # lowers the scale and skips that update itself.
-        finite = tf.math.is_finite(loss) if loss_scaled else _all_finite([loss, *gradients])
-        finite = tf.logical_and(finite, valid)
+        finite_loss = tf.logical_and(tf.math.is_finite(loss), valid)
+        finite = tf.logical_and(finite_loss, _all_finite(gradients))
 
         def apply():
             optimizer.apply(gradients, variables)
@@ -240,6 +240,13 @@ class TrainStep:
                 variable.assign(value)
             return tf.constant(False)
 
+        def overflow():
+            # A finite loss whose scaled gradients overflow float16: handed to the optimizer, which
+            # halves its loss scale and updates nothing; skipped and counted like any other bad step.
+            optimizer.apply(gradients, variables)
+            return restore()
+
+        skip = (lambda: tf.cond(finite_loss, overflow, restore)) if loss_scaled else restore  # noqa: E731
         logs["loss"] = loss
-        logs["finite"] = tf.cond(finite, apply, restore)
+        logs["finite"] = tf.cond(finite, apply, skip)
         return logs

@@ -1,36 +1,35 @@
 """Run by test_training.py in its own process: the CPU must be split before TensorFlow starts.
 
+    python tests/train/distributed_check.py [PRECISION]    # float32 (default) or mixed_float16
+
 Prints one JSON line: the loss of one training step on the same batch under the
 default strategy and under MirroredStrategy over two logical CPUs, and how much
-the two weight updates differ. The network is a small 4-scale conv net with
-batch norm rather than the ResNet50 U-Net: what is checked is the step's
+the two weight updates differ. The network is the small 4-scale conv net with
+batch norm of training_helpers rather than the ResNet50 U-Net: what is checked is the step's
 distribution (per-replica losses, gradient reduction, synchronised batch norm,
-one update), and tracing ResNet50 four times would cost minutes.
+one update, and under mixed_float16 the loss scaling), and tracing ResNet50 four times
+would cost minutes.
 """
 
 import json
+import sys
+from pathlib import Path
 
 import keras
 import numpy as np
 import tensorflow as tf
 
-from rmd_tf.model import synchronize_batch_norm
-from rmd_tf.train.components import split_cpu
-from rmd_tf.train.step import TrainStep
-from test_train_step import B, make_batch  # the same batch as the single-device step test
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/, for training_helpers
 
+from rmd_tf.model import synchronize_batch_norm  # noqa: E402
+from rmd_tf.train.components import split_cpu  # noqa: E402
+from rmd_tf.train.step import TrainStep  # noqa: E402
+from test_train_step import B, make_batch  # noqa: E402  (the same batch as the single-device step test)
+from training_helpers import small_depthnet  # noqa: E402
+
+PRECISION = sys.argv[1] if len(sys.argv) > 1 else "float32"
 split_cpu(2)
-
-
-def small_depthnet() -> keras.Model:
-    """Relative depth at 1, 1/2, 1/4 and 1/8 resolution from conv + batch norm + ReLU blocks."""
-    images = keras.Input((None, None, 3))
-    x, depths = images, []
-    for level in range(4):
-        x = keras.layers.Conv2D(8, 3, strides=1 if level == 0 else 2, padding="same", use_bias=False)(x)
-        x = keras.layers.ReLU()(keras.layers.BatchNormalization()(x))
-        depths.append(keras.layers.Conv2D(1, 3, padding="same")(x))
-    return keras.Model(images, depths)
+keras.mixed_precision.set_global_policy(PRECISION)
 
 
 def one_step(strategy):
@@ -42,12 +41,15 @@ def one_step(strategy):
         # SGD: the update is linear in the gradient (Adam's first step is ±lr wherever
         # a gradient is float noise, which would hide or fake a difference).
         optimizer = keras.optimizers.SGD(0.1)
+        if PRECISION == "mixed_float16":
+            optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
     before = [w.numpy() for w in model.trainable_weights]
     step = TrainStep(model, optimizer, global_batch_size=B, strategy=strategy)
     dataset = tf.data.Dataset.from_tensors(make_batch(np.random.default_rng(0)))
     if strategy.num_replicas_in_sync > 1:
         dataset = strategy.experimental_distribute_dataset(dataset)
     logs = [step(b) for b in dataset][0]
+    assert bool(logs["finite"]), "the step was skipped"
     return float(logs["loss"]), [w.numpy() - b for w, b in zip(model.trainable_weights, before)]
 
 
@@ -57,6 +59,7 @@ mirrored_loss, mirrored_update = one_step(mirrored)
 largest = max(float(np.max(np.abs(u))) for u in default_update)
 difference = max(float(np.max(np.abs(a - b))) for a, b in zip(default_update, mirrored_update)) / largest
 print(json.dumps({
+    "precision": keras.mixed_precision.global_policy().name,
     "replicas": mirrored.num_replicas_in_sync,
     "default_loss": default_loss,
     "mirrored_loss": mirrored_loss,

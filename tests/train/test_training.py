@@ -11,7 +11,7 @@ import keras
 import numpy as np
 import pytest
 import tensorflow as tf
-from training_helpers import HEIGHT, WIDTH, evaluate, tiny_config
+from training_helpers import HEIGHT, WIDTH, evaluate, stop_after, tiny_config
 
 from rmd_tf.errors import InputError, RmdError
 from rmd_tf.model import build_relative_depthnet
@@ -55,25 +55,6 @@ def test_training_reduces_the_loss_and_abs_rel(manifest, tmp_path):
     assert after["photometric"] < 0.6 * before["photometric"]
     assert after["abs_rel"] < 0.6 * before["abs_rel"]
     assert after_inference["abs_rel"] < 0.9 * before_inference["abs_rel"]
-
-
-def stop_after(trainer: Trainer, steps: int) -> Trainer:
-    """Makes `trainer` stop after `steps` steps, as SIGTERM would (checkpoint, then exit)."""
-    build = trainer._build
-
-    def build_then_wrap():
-        build()
-        step_fn = trainer.step_fn
-
-        def counted(batch):
-            logs = step_fn(batch)
-            trainer.stop_requested = trainer.step >= steps
-            return logs
-
-        trainer.step_fn = counted
-
-    trainer._build = build_then_wrap
-    return trainer
 
 
 @pytest.mark.slow  # minutes on 2 cores; docs/structure.md's Tests section lists the slow tests
@@ -146,17 +127,26 @@ def assert_summaries_written(run_dir):
     assert saved["max_steps"] == 6 and saved["photometric_weight"] == 0.15
 
 
+# (loss, update) tolerances, relative. Measured: float32 1e-7 and 1.8e-5; mixed_float16, where the
+# synchronised batch norm's statistics come from per-replica sums that another order rounds
+# differently before the activations are rounded to float16, 6.6e-6 and 1.0e-4.
+MIRRORED_TOLERANCES = {"float32": (1e-5, 1e-3), "mixed_float16": (1e-4, 1e-3)}
+
+
 @pytest.mark.slow
-def test_mirrored_strategy_gives_the_default_strategys_loss(tmp_path):
-    """Two logical CPU devices, one batch: the same loss and the same update as one device."""
+@pytest.mark.parametrize("precision", list(MIRRORED_TOLERANCES))
+def test_mirrored_strategy_gives_the_default_strategys_loss(precision):
+    """Two logical CPU devices, one batch: the same loss and the same update as one device (under
+    mixed_float16 with loss scaling too)."""
     result = subprocess.run(
-        [sys.executable, str(TESTS / "distributed_check.py")], capture_output=True, text=True, timeout=600
+        [sys.executable, str(TESTS / "distributed_check.py"), precision], capture_output=True, text=True, timeout=900
     )
     assert result.returncode == 0, result.stderr[-3000:]
     values = json.loads(result.stdout.strip().splitlines()[-1])
-    assert values["replicas"] == 2
-    assert values["mirrored_loss"] == pytest.approx(values["default_loss"], rel=1e-5)
-    assert values["relative_update_difference"] < 1e-3
+    assert values["replicas"] == 2 and values["precision"] == precision
+    loss_tolerance, update_tolerance = MIRRORED_TOLERANCES[precision]
+    assert values["mirrored_loss"] == pytest.approx(values["default_loss"], rel=loss_tolerance)
+    assert values["relative_update_difference"] < update_tolerance
 
 
 def test_repeated_non_finite_steps_stop_the_run(manifest, tmp_path):
