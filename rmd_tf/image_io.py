@@ -7,6 +7,7 @@ for JPEG and PNG (a few small reads), by a full Pillow decode for the other form
 
 from __future__ import annotations
 
+import io
 import os
 import warnings
 from pathlib import Path
@@ -16,6 +17,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from rmd_tf.errors import FormatError
+from rmd_tf.paths import RemotePath, as_path
 
 JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"  # SOI and EOI markers
 JPEG_START_OF_SCAN = 0xDA  # the SOS marker's second byte: entropy-coded data follows its header
@@ -51,9 +53,11 @@ def incomplete_image(path: str | os.PathLike, decode: bool = True) -> str:
     Both read the file's last bytes, and the rest only when those are not the marker. Another
     format Pillow knows is decoded in full with `decode` (else passed); one it does not is passed.
     """
+    file = as_path(path)
     try:
-        with open(path, "rb") as handle:
-            head, size = handle.read(8), os.fstat(handle.fileno()).st_size
+        with file.open("rb") as handle:
+            head = handle.read(8)
+            size = file.stat_size() if isinstance(file, RemotePath) else os.fstat(handle.fileno()).st_size
             if head[:2] == JPEG_START:
                 problem = _jpeg_problem(handle, size)
             elif head == PNG_SIGNATURE:
@@ -63,7 +67,7 @@ def incomplete_image(path: str | os.PathLike, decode: bool = True) -> str:
     except OSError:
         return ""
     if problem is None and decode:  # another format, or a JPEG of a structure not walked here
-        return _decode_problem(path)
+        return _decode_problem(io.BytesIO(file.read_bytes()) if isinstance(file, RemotePath) else path)
     return problem or ""
 
 
@@ -100,7 +104,7 @@ def _png_problem(handle, size: int) -> str:
     return "" if PNG_END in handle.read() else "truncated PNG: no IEND chunk after the image data"
 
 
-def _decode_problem(path: str | os.PathLike) -> str:
+def _decode_problem(path: str | os.PathLike | io.BytesIO) -> str:
     limit = Image.MAX_IMAGE_PIXELS
     Image.MAX_IMAGE_PIXELS = None  # the tools check sizes from the header themselves
     try:

@@ -40,6 +40,7 @@ from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_bytes_atomic
 from rmd_tf.image_io import DEPTH_PNG_SCALE, depth_png_bytes, header_size, pfm_bytes, read_sparse_depth
 from rmd_tf.image_io import require_complete_image
+from rmd_tf.paths import as_path
 from rmd_tf.run_dir import FLAGS_FILE, RunDir
 
 FLAGS = flags.FLAGS
@@ -98,7 +99,7 @@ def load_predictor(path: str | Path, checkpoint: str | None = None):
         path: a SavedModel folder (saved_model.pb) or a training run folder (flags.json).
         checkpoint: with a run folder, a checkpoint prefix (default: the run's latest).
     """
-    path = Path(path)
+    path = as_path(path)  # a local folder, or a run in a bucket (gs://...)
     if not path.exists():
         raise FormatError(f"{path}: no such model folder")
     saved_model = (path / "saved_model.pb").is_file()

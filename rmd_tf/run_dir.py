@@ -14,20 +14,22 @@
         train/          TensorBoard summaries
 
 Everything that reads or writes a run (the trainer, restore, export, predict, evaluate, the
-demo) goes through `RunDir`, so the names live here alone.
+demo) goes through `RunDir`, so the names live here alone. The folder may be a bucket URL
+(gs://..., or ram:// in the tests): its files are then read and written through `tf.io.gfile`
+(`rmd_tf.paths`).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import uuid
 from pathlib import Path
 from typing import Any
 
 from rmd_tf.errors import FormatError
 from rmd_tf.fileio import write_text_atomic
+from rmd_tf.paths import as_path, remove_tree
 
 FLAGS_FILE = "flags.json"
 CHECKPOINTS = "checkpoints"
@@ -45,10 +47,10 @@ def checkpoint_step(prefix: str) -> int:
 
 
 class RunDir:
-    """A training run folder (it need not exist yet)."""
+    """A training run folder (it need not exist yet): a local path or a URL."""
 
     def __init__(self, path: str | os.PathLike):
-        self.path = Path(path)
+        self.path = as_path(path)
 
     def __repr__(self) -> str:
         return f"RunDir({str(self.path)!r})"
@@ -100,7 +102,7 @@ class RunDir:
         if state is None:
             return None
         prefix = state.model_checkpoint_path
-        if not os.path.isfile(f"{prefix}.index"):
+        if not as_path(f"{prefix}.index").is_file():
             raise FormatError(f"{self.checkpoints / CHECKPOINT_STATE}: names the checkpoint {Path(prefix).name}, "
                               f"but {prefix}.index is missing; put the checkpoint back, or name the newest "
                               "ckpt-N still there in model_checkpoint_path")
@@ -116,7 +118,7 @@ class RunDir:
         state = self._checkpoint_state()
         if state is None:
             return []
-        kept = [path for path in state.all_model_checkpoint_paths if os.path.isfile(f"{path}.index")]
+        kept = [path for path in state.all_model_checkpoint_paths if as_path(f"{path}.index").is_file()]
         return sorted((checkpoint_step(path), path) for path in kept)
 
     def _checkpoint_state(self):
@@ -157,7 +159,7 @@ class RunDir:
                 and all(isinstance(entry.get(key), int) for key in ("step", "batches"))):
             raise FormatError(f"{pointer}: expected a JSON object with weights, step, checkpoint and batches")
         prefix = self.serving / entry["weights"]
-        if not Path(f"{prefix}.index").is_file():
+        if not as_path(f"{prefix}.index").is_file():
             raise FormatError(f"{pointer}: its weights {prefix}.index are missing")
         return {"prefix": str(prefix), "step": entry["step"], "checkpoint": entry["checkpoint"],
                 "batches": entry["batches"]}
@@ -195,7 +197,7 @@ class RunDir:
             if path.name.split(".", 1)[0] == listed:
                 continue
             if path.is_dir():  # the temporary folder of a write cut short
-                shutil.rmtree(path, ignore_errors=True)
+                remove_tree(path)
             else:
                 path.unlink(missing_ok=True)
 

@@ -19,7 +19,7 @@ CHECKED_PACKAGES = ("rmd_tf", "preprocess")
 
 #: (layer, its units), lowest first.
 LAYERS = (
-    ("base", ("rmd_tf", "rmd_tf.errors", "rmd_tf.fileio", "rmd_tf.image_io", "rmd_tf._tensorflow",
+    ("base", ("rmd_tf", "rmd_tf.errors", "rmd_tf.paths", "rmd_tf.fileio", "rmd_tf.image_io", "rmd_tf._tensorflow",
               "rmd_tf.cli", "rmd_tf.config_flags", "rmd_tf.loss_config", "rmd_tf.run_dir",
               "rmd_tf.sizes", "rmd_tf.poses", "rmd_tf.geometry")),
     ("devkits", ("rmd_tf.devkits",)),

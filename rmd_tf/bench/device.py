@@ -94,6 +94,20 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+#: the instruction-set flags a speed figure names (AVX2, AVX-512, the bfloat16 ones)
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+
+
+def cpu_line() -> str:
+    """'<model>, <n> cores, flags <the SPEED_FLAGS it has>': the CPU as a speed figure names it."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as info:
+            words = set(next((line for line in info if line.startswith("flags")), "").split())
+    except OSError:
+        words = set()
+    return f"{cpu_model()}, {os.cpu_count()} cores, flags {' '.join(f for f in SPEED_FLAGS if f in words) or 'unknown'}"
+
+
 def describe_device() -> dict:
     """CPU model and cores, GPUs, library versions: what a rate is only comparable under."""
     usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

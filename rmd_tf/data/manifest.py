@@ -44,14 +44,17 @@ non-finite numbers: the files it writes are standard JSON. `PairRecord.to_json` 
 `PairRecord.from_json` are the one place a record meets JSON (the preprocessing runner's
 result.json holds the same records).
 
-This module knows the format only; the value checks are in `rmd_tf.data.manifest_validation`
+This module knows the format only (the JSON type checks of its fields are
+`rmd_tf.data.json_fields`); the value checks are in `rmd_tf.data.manifest_validation`
 (which imports this one, never the reverse) and the command-line validator
 `rmd-validate-manifest` is `rmd_tf.data.validate_manifest`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import gc
 import json
 import os
 from collections.abc import Sequence
@@ -59,8 +62,10 @@ from pathlib import Path
 
 import numpy as np
 
+from rmd_tf.data.json_fields import check_fields, expect, json_type, matrix, plain_fields, record_object
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.fileio import write_text_atomic
+from rmd_tf.paths import RemotePath, as_path
 
 __all__ = [
     "FORMAT", "VERSION", "SUPPORTED_VERSIONS", "PairRecord", "ViewRecord", "Manifest", "read_manifest",
@@ -83,6 +88,13 @@ _REQUIRED_FIELDS = (
 )
 _OPTIONAL_FIELDS = ("num_points1", "num_points2")
 _MATRIX_SIZES = {"K1": 3, "K2": 3, "T_2_from_1": 4}
+# The JSON type of each field (`rmd_tf.data.json_fields.plain_fields`: an int is a matrix of that size).
+_PAIR_TYPES = {**dict.fromkeys(("scene", "image1", "image2", "dataset"), str), **_MATRIX_SIZES,
+               **dict.fromkeys(("median_depth1", "median_depth2"), float),
+               **dict.fromkeys(("height", "width", *_OPTIONAL_FIELDS), int)}
+_VIEW_TYPES = {**dict.fromkeys(("scene", "image", "dataset"), str), **_VIEW_MATRIX_SIZES, "median_depth": float,
+               **dict.fromkeys(("height", "width", *_VIEW_OPTIONAL_FIELDS), int), "partners": list}
+_PAIR_REQUIRED, _VIEW_REQUIRED = frozenset(_REQUIRED_FIELDS), frozenset(_VIEW_REQUIRED_FIELDS)
 
 
 @dataclasses.dataclass(eq=False)
@@ -142,18 +154,21 @@ class PairRecord:
         Raises:
             FormatError: naming `where`, the scene (when readable) and the field.
         """
-        item, where = _record_object(item, _REQUIRED_FIELDS, _OPTIONAL_FIELDS, where)
+        values = plain_fields(item, _PAIR_TYPES, _PAIR_REQUIRED)
+        if values is not None:
+            return cls(**values)
+        item, where = record_object(item, _REQUIRED_FIELDS, _OPTIONAL_FIELDS, where)
         values = {}
         for name, value in item.items():
             at = f"{where}, field {name!r}"
             if name in ("scene", "image1", "image2", "dataset"):
-                values[name] = _expect(value, str, "a string", at)
+                values[name] = expect(value, str, "a string", at)
             elif name in _MATRIX_SIZES:
-                values[name] = _matrix(value, _MATRIX_SIZES[name], at)
+                values[name] = matrix(value, _MATRIX_SIZES[name], at)
             elif name.startswith("median_depth"):
-                values[name] = float(_expect(value, (int, float), "a number", at))
+                values[name] = float(expect(value, (int, float), "a number", at))
             else:
-                values[name] = _expect(value, int, "an integer", at)
+                values[name] = expect(value, int, "an integer", at)
         return cls(**values)
 
 
@@ -193,36 +208,40 @@ class ViewRecord:
     @classmethod
     def from_json(cls, item: object, where: str) -> ViewRecord:
         """Parses one JSON view strictly, as `PairRecord.from_json` does a pair."""
-        item, where = _record_object(item, _VIEW_REQUIRED_FIELDS, _VIEW_OPTIONAL_FIELDS, where)
+        values = plain_fields(item, _VIEW_TYPES, _VIEW_REQUIRED)
+        if values is not None:
+            return cls(**values)
+        item, where = record_object(item, _VIEW_REQUIRED_FIELDS, _VIEW_OPTIONAL_FIELDS, where)
         values = {}
         for name, value in item.items():
             at = f"{where}, field {name!r}"
             if name in ("scene", "image", "dataset"):
-                values[name] = _expect(value, str, "a string", at)
+                values[name] = expect(value, str, "a string", at)
             elif name in _VIEW_MATRIX_SIZES:
-                values[name] = _matrix(value, _VIEW_MATRIX_SIZES[name], at)
+                values[name] = matrix(value, _VIEW_MATRIX_SIZES[name], at)
             elif name == "median_depth":
-                values[name] = float(_expect(value, (int, float), "a number", at))
+                values[name] = float(expect(value, (int, float), "a number", at))
             elif name == "partners":
-                _expect(value, list, "an array of integers", at)
-                values[name] = [_expect(p, int, "an integer", f"{at}[{i}]") for i, p in enumerate(value)]
+                expect(value, list, "an array of integers", at)
+                values[name] = [expect(p, int, "an integer", f"{at}[{i}]") for i, p in enumerate(value)]
             else:
-                values[name] = _expect(value, int, "an integer", at)
+                values[name] = expect(value, int, "an integer", at)
         return cls(**values)
 
 
 @dataclasses.dataclass
 class Manifest:
     """A data set's list of pairs, and (version 2) its views with their candidate partners.
-    `path` is the file it was read from (None if built in memory)."""
+    `path` is the file it was read from (None if built in memory): a local path, or a URL
+    (`rmd_tf.paths.RemotePath`) for a manifest in a bucket."""
 
     dataset: str
     pairs: list[PairRecord]
-    path: Path | None = dataclasses.field(default=None, compare=False)
+    path: Path | RemotePath | None = dataclasses.field(default=None, compare=False)
     views: list[ViewRecord] = dataclasses.field(default_factory=list)
 
     @property
-    def root(self) -> Path | None:
+    def root(self) -> Path | RemotePath | None:
         """The directory the image paths are relative to, when known."""
         return None if self.path is None else self.path.parent
 
@@ -254,14 +273,33 @@ def _same(a: object, b: object) -> bool:
 
 # ------------------------------------------------------------------- reading
 def read_manifest(path: str | os.PathLike) -> Manifest:
-    """Reads a manifest file and checks its structure and field types (not the values).
+    """Reads a manifest file (a local path, or a URL such as gs://...) and checks its structure
+    and field types (not the values).
 
     Raises:
         FormatError: naming the file (and the record index and field) for invalid JSON,
             another `format`, an unsupported `version`, missing, unknown or ill-typed fields.
         OSError: when the file cannot be read.
     """
-    path = Path(path).absolute()
+    path = as_path(path).absolute()
+    with _no_garbage_collection():
+        return _read_manifest(path)
+
+
+@contextlib.contextmanager
+def _no_garbage_collection():
+    """Python's cycle collector paused: reading a large manifest builds millions of containers,
+    none of them in a cycle, and collecting while they pile up takes half the reading time."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _read_manifest(path: Path | RemotePath) -> Manifest:
     try:
         data = json.loads(path.read_bytes().decode("utf-8"))
     except UnicodeDecodeError as error:
@@ -270,7 +308,7 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         where = f"{path}:{error.lineno}:{error.colno}"
         raise FormatError(f"{where}: invalid JSON: {error.msg}") from error
     if not isinstance(data, dict):
-        raise FormatError(f"{path}: the top level must be a JSON object, got {_json_type(data)}")
+        raise FormatError(f"{path}: the top level must be a JSON object, got {json_type(data)}")
     if data.get("format") != FORMAT:
         raise FormatError(f"{path}: 'format' must be {FORMAT!r}, got {data.get('format')!r}")
     version = data.get("version")
@@ -279,58 +317,13 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         raise FormatError(
             f"{path}: unsupported manifest version {version!r}; supported: {supported}"
         )
-    _check_fields(data, _TOP_LEVEL_FIELDS, (_VIEWS_FIELD,) if version >= 2 else (), f"{path}")
-    dataset = _expect(data["dataset"], str, "a string", f"{path}: field 'dataset'")
-    pairs = _expect(data["pairs"], list, "an array", f"{path}: field 'pairs'")
+    check_fields(data, _TOP_LEVEL_FIELDS, (_VIEWS_FIELD,) if version >= 2 else (), f"{path}")
+    dataset = expect(data["dataset"], str, "a string", f"{path}: field 'dataset'")
+    pairs = expect(data["pairs"], list, "an array", f"{path}: field 'pairs'")
     records = [PairRecord.from_json(item, f"{path}: pairs[{index}]") for index, item in enumerate(pairs)]
-    views = _expect(data.get(_VIEWS_FIELD, []), list, "an array", f"{path}: field 'views'")
+    views = expect(data.get(_VIEWS_FIELD, []), list, "an array", f"{path}: field 'views'")
     views = [ViewRecord.from_json(item, f"{path}: views[{index}]") for index, item in enumerate(views)]
     return Manifest(dataset, records, path, views)
-
-
-def _record_object(item: object, required: Sequence[str], optional: Sequence[str], where: str) -> tuple[dict, str]:
-    """A record's JSON object with its fields checked, and `where` naming its scene when readable."""
-    item = _expect(item, dict, "an object", where)
-    if isinstance(item.get("scene"), str):
-        where += f" (scene {item['scene']!r})"
-    _check_fields(item, required, optional, where)
-    return item, where
-
-
-def _check_fields(item: dict, required: Sequence[str], optional: Sequence[str], where: str) -> None:
-    missing = [name for name in required if name not in item]
-    if missing:
-        raise FormatError(f"{where}: missing field(s) {', '.join(missing)}")
-    unknown = sorted(set(item) - set(required) - set(optional))
-    if unknown:
-        raise FormatError(f"{where}: unknown field(s) {', '.join(unknown)}")
-
-
-def _expect(value: object, kind: type | tuple, description: str, where: str):
-    # bool is an int in Python but never a valid number here.
-    if isinstance(value, bool) or not isinstance(value, kind):
-        raise FormatError(f"{where}: expected {description}, got {_json_type(value)}")
-    return value
-
-
-def _matrix(value: object, size: int, where: str) -> np.ndarray:
-    def is_row(row: object) -> bool:
-        return isinstance(row, list) and len(row) == size and all(_is_json_number(x) for x in row)
-
-    if not (isinstance(value, list) and len(value) == size and all(is_row(row) for row in value)):
-        raise FormatError(f"{where}: expected a {size}x{size} array of numbers")
-    return np.array(value, dtype=np.float64)
-
-
-def _json_type(value: object) -> str:
-    names = {type(None): "null", bool: "a boolean", int: "a number", float: "a number",
-             str: "a string", list: "an array", dict: "an object"}
-    return names.get(type(value), type(value).__name__)
-
-
-def _is_json_number(value: object) -> bool:
-    # bool is an int in Python but never a valid number here.
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 # ------------------------------------------------------------------- writing
@@ -343,7 +336,7 @@ def write_manifest(path: str | os.PathLike, manifest: Manifest) -> None:
         InputError: naming the record, when a matrix has the wrong shape or a number is
             not finite (the file would not be standard JSON).
     """
-    write_text_atomic(Path(path), manifest_text(manifest))
+    write_text_atomic(path, manifest_text(manifest))
 
 
 def manifest_text(manifest: Manifest) -> str:

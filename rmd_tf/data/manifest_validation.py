@@ -4,7 +4,9 @@
 asked, that each image exists, is an 8-bit colour image (RGB or palette PNG, colour JPEG) of the
 record's size, and is not smaller than the training size. `require_valid` turns the problems into
 one `ManifestError`. This module reads records of `rmd_tf.data.manifest`, which never imports it;
-the command-line tool over it is `rmd_tf.data.validate_manifest`.
+the command-line tool over it is `rmd_tf.data.validate_manifest`. The rules for a record's values
+(one record, and all records at once) are `rmd_tf.data.value_checks`; duplicated and degenerate
+pairs are `rmd_tf.data.pair_checks`.
 
 Grayscale, 16-bit and alpha-channel images are problems rather than silently converted: in an
 image slot they are almost always a mistake upstream (a depth map or mask in place of the photo,
@@ -15,23 +17,22 @@ on them without complaint.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import struct
-from collections.abc import Sequence
-from pathlib import Path, PurePosixPath, PureWindowsPath
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from rmd_tf.data.manifest import Manifest, PairRecord, ViewRecord
 from rmd_tf.data.pair_checks import redundancy_problems
+from rmd_tf.data.value_checks import (
+    fast_join, is_int, pair_value_problems, passing_pairs, passing_views, path_problem, view_value_problems)
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.image_io import incomplete_image
+from rmd_tf.paths import RemotePath, as_path
 
-# Largest accepted max |R^T R - I| of a pose rotation; poses printed with ~6 digits pass.
-ROTATION_TOLERANCE = 1e-3
-_POINT_COUNT_FIELDS = ("num_points1", "num_points2")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -67,6 +68,7 @@ def validate_manifest(
     check_images: bool = True,
     decode: bool = False,
     min_size: tuple[int, int] | None = None,
+    image_sample: int | None = None,
 ) -> list[Problem]:
     """Checks every record and returns all problems found (empty when the manifest is valid).
 
@@ -79,11 +81,14 @@ def validate_manifest(
         decode: decode every image fully, which also catches truncated files (slow).
         min_size: (H, W) training size; a record whose images are smaller in either
             dimension is a problem (they would be upsampled).
+        image_sample: check at most this many distinct image files (`sampled_images`: spread
+            evenly over the manifest, the same ones every time); None: every one. The values of
+            every record are checked whatever this is.
 
     Raises:
         InputError: when images are to be checked and no root is known.
     """
-    root = Path(root) if root is not None else manifest.root
+    root = as_path(root) if root is not None else manifest.root
     if check_images and root is None:
         raise InputError("validate_manifest needs root= to check images of an in-memory manifest")
     problems = []
@@ -91,9 +96,15 @@ def validate_manifest(
         problems.append(Problem(None, None, "dataset", "must be a non-empty string"))
     if not manifest.pairs:
         problems.append(Problem(None, None, "pairs", "the manifest has no pairs"))
-    checked: dict[Path, str | tuple[int, int]] = {}  # images shared by several pairs are read once
+    # Images shared by several records are read once; None marks one left out of the sample.
+    checked: dict[str, str | tuple[int, int] | None] = {}
+    if check_images and image_sample is not None:
+        files = image_file_names(manifest, root)
+        checked.update(dict.fromkeys(set(files) - set(sampled_images(files, image_sample))))
+    file_of = _image_file_of(root)
+    passing = passing_pairs(manifest.pairs)  # the rest get the per-record checks, which name their problems
     for index, record in enumerate(manifest.pairs):
-        found = _value_problems(record)
+        found = [] if passing[index] else pair_value_problems(record)
         if min_size is not None and _is_smaller(record, min_size):
             message = (
                 f"images are {record.width}x{record.height} (WxH), smaller than the training size "
@@ -101,12 +112,40 @@ def validate_manifest(
             )
             found.append(("height", message))
         for name in ("image1", "image2"):
-            messages = _image_problems(record, name, root, check_images, decode, checked)
+            messages = _image_problems(record, name, file_of, check_images, decode, checked)
             found += [(name, message) for message in messages]
         scene = record.scene if isinstance(record.scene, str) else None
         problems += [Problem(index, scene, field, message) for field, message in found]
-    problems += _views_problems(manifest.views, root, check_images, decode, min_size, checked)
+    problems += _views_problems(manifest.views, file_of, check_images, decode, min_size, checked)
     return problems + _redundancy(manifest)
+
+
+def image_files(manifest: Manifest, root) -> list[Path | RemotePath]:
+    """The distinct image files of the manifest's pairs, then views, in file order (root / path;
+    malformed paths, which are value problems, left out)."""
+    return [as_path(name) for name in image_file_names(manifest, root)]
+
+
+def image_file_names(manifest: Manifest, root) -> list[str]:
+    """`image_files` as strings, as problems name them (quicker: no path objects)."""
+    relatives = [getattr(r, n) for r in manifest.pairs for n in ("image1", "image2")]
+    relatives += [view.image for view in manifest.views]
+    file_of = _image_file_of(as_path(root))
+    return list(dict.fromkeys(file_of(r) for r in relatives if path_problem(r) is None))
+
+
+def _image_file_of(root: Path | RemotePath | None) -> Callable[[str], str] | None:
+    """str(root / relative) of a relative image path (None without a root)."""
+    return None if root is None else fast_join(lambda relative: str(root / relative))
+
+
+def sampled_images(files: Sequence, count: int) -> list:
+    """At most `count` of `files`, evenly spaced from the first to the last (all when fewer)."""
+    if count <= 0:
+        return []
+    if len(files) <= count:
+        return list(files)
+    return [files[i] for i in np.linspace(0, len(files) - 1, count).round().astype(int)]
 
 
 def _redundancy(manifest: Manifest) -> list[Problem]:
@@ -118,8 +157,8 @@ def _redundancy(manifest: Manifest) -> list[Problem]:
     return found
 
 
-def _views_problems(views: Sequence[ViewRecord], root: Path | None, check_images: bool, decode: bool,
-                    min_size: tuple[int, int] | None, checked: dict) -> list[Problem]:
+def _views_problems(views: Sequence[ViewRecord], file_of: Callable[[str], str] | None, check_images: bool,
+                    decode: bool, min_size: tuple[int, int] | None, checked: dict) -> list[Problem]:
     """The problems of version 2's views: as a pair's fields, plus partners that name no other
     view of the scene."""
     position, per_scene = [], {}
@@ -127,23 +166,13 @@ def _views_problems(views: Sequence[ViewRecord], root: Path | None, check_images
         position.append(per_scene.get(view.scene, 0))
         per_scene[view.scene] = position[-1] + 1
     problems = []
+    passing = passing_views(views, position, per_scene)
     for index, view in enumerate(views):
-        found = _name_and_size_problems(view)
-        found += [("K", m) for m in _intrinsics_problems(view.K, view.height, view.width)]
-        found += [("cam_from_world", m) for m in _pose_problems(view.cam_from_world)]
-        if not (_is_number(view.median_depth) and math.isfinite(view.median_depth) and view.median_depth > 0):
-            found.append(("median_depth", f"must be a finite number > 0, got {view.median_depth!r}"))
-        if view.num_points is not None and not _is_int(view.num_points, minimum=0):
-            found.append(("num_points", f"must be a non-negative integer, got {view.num_points!r}"))
-        count = per_scene.get(view.scene, 0)
-        wrong = [p for p in view.partners if not (_is_int(p, minimum=0) and p < count) or p == position[index]]
-        if wrong:
-            found.append(("partners", f"{wrong} name no other of the scene's {count} view(s) (positions 0.."
-                                      f"{count - 1}, this view is {position[index]})"))
+        found = [] if passing[index] else view_value_problems(view, position[index], per_scene.get(view.scene, 0))
         if min_size is not None and _is_smaller(view, min_size):
             found.append(("height", f"image is {view.width}x{view.height} (WxH), smaller than the training size "
                                     f"{min_size[1]}x{min_size[0]}"))
-        found += [("image", m) for m in _image_problems(view, "image", root, check_images, decode, checked)]
+        found += [("image", m) for m in _image_problems(view, "image", file_of, check_images, decode, checked)]
         scene = view.scene if isinstance(view.scene, str) else None
         problems += [Problem(index, scene, field, message, "views") for field, message in found]
     return problems
@@ -161,108 +190,28 @@ def require_valid(
         raise ManifestError(problems, manifest.path)
 
 
-def _value_problems(record: PairRecord) -> list[tuple[str, str]]:
-    found = _name_and_size_problems(record)
-    for name in ("K1", "K2"):
-        messages = _intrinsics_problems(getattr(record, name), record.height, record.width)
-        found += [(name, message) for message in messages]
-    found += [("T_2_from_1", m) for m in _pose_problems(record.T_2_from_1)]
-    for name in ("median_depth1", "median_depth2"):
-        value = getattr(record, name)
-        if not (_is_number(value) and math.isfinite(value) and value > 0):
-            found.append((name, f"must be a finite number > 0, got {value!r}"))
-    for name in _POINT_COUNT_FIELDS:
-        value = getattr(record, name)
-        if value is not None and not _is_int(value, minimum=0):
-            found.append((name, f"must be a non-negative integer, got {value!r}"))
-    return found
-
-
-def _name_and_size_problems(record: PairRecord | ViewRecord) -> list[tuple[str, str]]:
-    """Scene and data-set names, and the stored image size, of a pair or a view."""
-    found = []
-    for name in ("scene", "dataset"):
-        if not isinstance(getattr(record, name), str) or not getattr(record, name):
-            found.append((name, "must be a non-empty string"))
-    for name in ("height", "width"):
-        if not _is_int(getattr(record, name)):
-            found.append((name, f"must be a positive integer, got {getattr(record, name)!r}"))
-    return found
-
-
-def _intrinsics_problems(K: np.ndarray, height: object, width: object) -> list[str]:
-    if np.shape(K) != (3, 3):
-        return [f"must be 3x3, got shape {np.shape(K)}"]
-    if not np.all(np.isfinite(K)):
-        return ["has non-finite entries"]
-    found = []
-    # Exact zeros, as rmd_tf.geometry.check_intrinsics requires.
-    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        found.append(f"must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        found.append(f"fx and fy must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if _is_int(height) and _is_int(width):
-        if not (-0.5 <= K[0, 2] <= width - 0.5 and -0.5 <= K[1, 2] <= height - 0.5):
-            found.append(
-                f"principal point ({K[0, 2]}, {K[1, 2]}) lies outside the {width}x{height} image "
-                "(intrinsics of another image size?)"
-            )
-    return found
-
-
-def _pose_problems(T: np.ndarray) -> list[str]:
-    if np.shape(T) != (4, 4):
-        return [f"must be 4x4, got shape {np.shape(T)}"]
-    if not np.all(np.isfinite(T)):
-        return ["has non-finite entries"]
-    found = []
-    if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > 1e-9:
-        found.append(f"last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    rotation = T[:3, :3]
-    error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
-    if error > ROTATION_TOLERANCE:
-        found.append(f"rotation is not orthonormal (max |R^T R - I| = {error:.3g})")
-    elif np.linalg.det(rotation) < 0:
-        found.append("rotation is a reflection (det R < 0)")
-    return found
-
-
 def _image_problems(
-    record: PairRecord, name: str, root: Path | None, check_images: bool, decode: bool,
-    checked: dict[Path, str | tuple[int, int]],
+    record: PairRecord | ViewRecord, name: str, file_of: Callable[[str], str] | None, check_images: bool,
+    decode: bool, checked: dict[str, str | tuple[int, int] | None],
 ) -> list[str]:
     relative = getattr(record, name)
-    problem = _path_problem(relative)
+    problem = path_problem(relative)
     if problem or not check_images:
         return [problem] if problem else []
-    file = root / relative
+    file = file_of(relative)
     if file not in checked:
-        checked[file] = _inspect_image(file, decode)
+        checked[file] = _inspect_image(as_path(file), decode)
     result = checked[file]
+    if result is None:  # not in the sample (`image_sample`)
+        return []
     if isinstance(result, str):
         return [result]
     width, height = result
-    if _is_int(record.height) and _is_int(record.width):
+    if is_int(record.height) and is_int(record.width):
         if (width, height) != (record.width, record.height):
             expected = f"{record.width}x{record.height}"
             return [f"image is {width}x{height} (WxH) on disk, the record says {expected}: {file}"]
     return []
-
-
-def _path_problem(relative: object) -> str | None:
-    if not isinstance(relative, str) or not relative:
-        return "must be a non-empty relative POSIX path"
-    if "\\" in relative:
-        return f"{relative!r} contains '\\'; use '/' as the separator"
-    pure = PurePosixPath(relative)
-    if pure.is_absolute() or PureWindowsPath(relative).drive:
-        return f"{relative!r} is absolute; paths must be relative to the manifest's directory"
-    depth = 0
-    for part in pure.parts:
-        depth += -1 if part == ".." else 1
-        if depth < 0:
-            return f"{relative!r} escapes the manifest's directory"
-    return None
 
 
 def _inspect_image(file: Path, decode: bool) -> str | tuple[int, int]:
@@ -272,7 +221,7 @@ def _inspect_image(file: Path, decode: bool) -> str | tuple[int, int]:
         return f"file does not exist: {file}"
     if not file.is_file():
         return f"not a regular file: {file}"
-    if file.stat().st_size == 0:
+    if _size(file) == 0:
         return f"file is empty (0 bytes): {file}"
     header = None if decode else _png_header(file)
     if header is not None:
@@ -283,7 +232,7 @@ def _inspect_image(file: Path, decode: bool) -> str | tuple[int, int]:
     else:
         if cut := incomplete_image(file):  # OpenCV would fill the rows of a JPEG cut short with grey
             return f"{cut}: {file}"
-        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+        image = _decode(file)
         if image is None:
             return f"cannot be decoded as an image: {file}"
         height, width = image.shape[:2]
@@ -298,13 +247,24 @@ def _inspect_image(file: Path, decode: bool) -> str | tuple[int, int]:
     return (width, height)
 
 
+def _size(file) -> int:
+    return file.stat_size() if isinstance(file, RemotePath) else file.stat().st_size
+
+
+def _decode(file) -> np.ndarray | None:
+    """The image as OpenCV reads it (unchanged channels and depth), None when it does not decode."""
+    if isinstance(file, RemotePath):
+        return cv2.imdecode(np.frombuffer(file.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+    return cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+
+
 # PNG IHDR colour types and what they hold.
 _PNG_COLOUR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale with alpha", 6: "RGBA"}
 
 
 def _png_header(file: Path) -> tuple[int, int, int, int] | None:
     """(width, height, bit depth, colour type) from a PNG header; None for other formats or a broken header."""
-    with open(file, "rb") as handle:
+    with file.open("rb") as handle:
         head = handle.read(26)
     if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
         return None
@@ -316,15 +276,6 @@ def _png_header(file: Path) -> tuple[int, int, int, int] | None:
 
 
 def _is_smaller(record: PairRecord, min_size: tuple[int, int]) -> bool:
-    if not (_is_int(record.height) and _is_int(record.width)):
+    if not (is_int(record.height) and is_int(record.width)):
         return False  # reported as a value problem
     return record.height < min_size[0] or record.width < min_size[1]
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-
-
-def _is_int(value: object, minimum: int = 1) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum
-

@@ -164,6 +164,10 @@ def make_dataset(
     views_per_scene: Sequence[int | None] | None = None,
     skip_pairs: int = 0,
     mixing: str = WEIGHTS,
+    shard: tuple[int, int] = (0, 1),
+    image_sample: int | None = None,
+    replicas_per_shard: int = 1,
+    tables: Sequence[ViewTable] | None = None,
 ) -> tf.data.Dataset:
     """Batches of augmented view pairs mixed from one or several manifests.
 
@@ -186,6 +190,18 @@ def make_dataset(
         mixing: "weights": each pair comes from a manifest drawn by `weights`; "union":
             each epoch is the union of the manifests' epochs at their natural sizes,
             shuffled together (the paper's MC + KITTI).
+        shard: (index, count): this input pipeline's share of every batch of
+            `config.batch_size` pairs (`shard_positions`), for multi-worker training; its
+            batches hold batch_size / count pairs. Together the `count` shards hold exactly
+            the pairs of the unsharded stream, and nothing outside a shard is read.
+        replicas_per_shard: the shard's batches are split into this many consecutive
+            per-replica batches (a worker with several GPUs).
+        tables: the manifests' `load_tables`, when already made (multi-worker training checks
+            the manifests before the workers connect); None: made here.
+        image_sample: check at most this many image files per manifest before starting
+            (`load_checked_table`); None: every one. With `skip_bad_records`, a record
+            whose image turns out unreadable when it is read is then dropped, with a warning
+            naming the file; without, reading it fails naming the file.
 
     Returns:
         A dataset of batch dicts (see the module docstring).
@@ -202,13 +218,15 @@ def make_dataset(
         raise InputError("weights mix the manifests by ratio; the union mixes them at their natural sizes: "
                          "give one or the other")
     weights = _normalised_weights(weights, len(manifests))
-    if views_per_scene is None:
-        views_per_scene = [config.views_per_scene] * len(manifests)
-    elif len(views_per_scene) != len(manifests):
-        raise InputError(f"got {len(views_per_scene)} views_per_scene for {len(manifests)} manifest(s)")
-    size = (config.height, config.width)
-    tables = [load_checked_table(m, skip_bad_records, check_images, size, sample_views=k is not None)
-              for m, k in zip(manifests, views_per_scene)]
+    views_per_scene = _views_per_scene(views_per_scene, len(manifests), config)
+    shard_index, shard_count = shard
+    parts = shard_count * replicas_per_shard
+    if not (shard_count >= 1 and 0 <= shard_index < shard_count and replicas_per_shard >= 1
+            and config.batch_size % parts == 0):
+        raise InputError(f"--batch_size={config.batch_size} does not split into {shard_count} worker(s) of "
+                         f"{replicas_per_shard} replica(s)")
+    if tables is None:
+        tables = load_tables(manifests, config, skip_bad_records, check_images, views_per_scene, image_sample)
     offsets = np.cumsum([0] + [len(t) for t in tables])
     if mixing == UNION:
         mixed = _union_stream(tables, offsets, views_per_scene, config)
@@ -220,12 +238,59 @@ def make_dataset(
     columns = {name: np.concatenate([t.rows[name] for t in tables]) for name in _VIEW_FIELDS}
     columns["dataset"] = np.concatenate([np.full(len(t), d, np.int32) for d, t in enumerate(tables)])
     table = {name: tf.constant(values) for name, values in columns.items()}
-    pairs = mixed.enumerate().skip(skip_pairs).map(
+    positions = mixed.enumerate().skip(skip_pairs)
+    if shard_count > 1:
+        positions = positions.filter(shard_positions(config.batch_size, shard_index, shard_count))
+    pairs = positions.map(
         _make_loader(table, config),
         num_parallel_calls=config.num_parallel_calls,
         deterministic=config.deterministic,
     )
-    return pairs.batch(config.batch_size, drop_remainder=True).prefetch(tf.data.AUTOTUNE)
+    if skip_bad_records and image_sample is not None:
+        pairs = pairs.ignore_errors(log_warning=True)  # an image left out of the start-up sample
+    return pairs.batch(config.batch_size // parts, drop_remainder=True).prefetch(tf.data.AUTOTUNE)
+
+
+def shard_positions(batch_size: int, index: int, count: int):
+    """The filter keeping shard `index` of `count` of a stream of (position, rows): of every
+    batch of `batch_size` consecutive positions, the `index`-th run of batch_size / count.
+
+    Worker k of N thus gets pairs [k·b, (k+1)·b) of each global batch (b = batch_size / N), so
+    the workers' batches, taken together in worker order, are the one-worker batches exactly,
+    and a resumed run (`skip_pairs`, a multiple of batch_size) stays exact.
+    """
+    share = batch_size // count
+
+    def keep(position: tf.Tensor, element: tf.Tensor) -> tf.Tensor:
+        del element
+        return tf.equal((position % batch_size) // share, index)
+
+    return keep
+
+
+def load_tables(
+    manifests: Sequence[Manifest | str | os.PathLike],
+    config: PipelineConfig = PipelineConfig(),
+    skip_bad_records: bool = False,
+    check_images: bool = True,
+    views_per_scene: Sequence[int | None] | None = None,
+    image_sample: int | None = None,
+) -> list[ViewTable]:
+    """Each manifest read, validated and turned into its `ViewTable` (`load_checked_table`), as
+    `make_dataset` serves it; numpy only, no TensorFlow op runs."""
+    views_per_scene = _views_per_scene(views_per_scene, len(manifests), config)
+    size = (config.height, config.width)
+    return [load_checked_table(m, skip_bad_records, check_images, size, sample_views=k is not None,
+                               image_sample=image_sample)
+            for m, k in zip(manifests, views_per_scene)]
+
+
+def _views_per_scene(views_per_scene, count: int, config: PipelineConfig) -> list[int | None]:
+    if views_per_scene is None:
+        return [config.views_per_scene] * count
+    if len(views_per_scene) != count:
+        raise InputError(f"got {len(views_per_scene)} views_per_scene for {count} manifest(s)")
+    return list(views_per_scene)
 
 
 def _normalised_weights(weights: Sequence[float] | None, count: int) -> list[float]:

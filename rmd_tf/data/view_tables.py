@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from absl import logging
 
 from rmd_tf.data.manifest import Manifest, read_manifest
-from rmd_tf.data.manifest_validation import ManifestError, Problem, validate_manifest
+from rmd_tf.data.manifest_validation import (
+    ManifestError, Problem, image_file_names, sampled_images, validate_manifest)
+from rmd_tf.data.value_checks import fast_join
 from rmd_tf.errors import InputError
 from rmd_tf.image_io import incomplete_image
+from rmd_tf.paths import absolute, join
 
 #: how a manifest's epochs are drawn: its fixed pairs, or (version 2) views and partners afresh
 PAIRS, VIEWS = "pairs", "views"
@@ -58,7 +61,12 @@ class ViewTable:
 
 
 def _absolute(root: str, relative: str) -> str:
-    return os.path.abspath(os.path.join(root, relative))
+    return join(root, relative)  # a local path made absolute, or a URL (a manifest in a bucket)
+
+
+def _absolute_under(root: str | os.PathLike) -> Callable[[str], str]:
+    """`_absolute(root, relative)` of each relative path, quickly (`fast_join`)."""
+    return fast_join(lambda relative: join(root, relative))
 
 
 def pair_table(manifest: Manifest, root: str | os.PathLike | None = None,
@@ -72,8 +80,9 @@ def pair_table(manifest: Manifest, root: str | os.PathLike | None = None,
     kept = list(range(len(manifest.pairs))) if kept is None else list(kept)
     pairs = [manifest.pairs[i] for i in kept]
     _, scene = np.unique([pair.scene for pair in pairs], return_inverse=True)
+    absolute_path = _absolute_under(root)
     rows = {
-        "image": np.array([_absolute(root, getattr(p, name)) for p in pairs for name in ("image1", "image2")], str),
+        "image": np.array([absolute_path(getattr(p, name)) for p in pairs for name in ("image1", "image2")], str),
         "K": np.array([getattr(p, name) for p in pairs for name in ("K1", "K2")], np.float32).reshape(-1, 3, 3),
         "pose": np.array([m for p in pairs for m in (np.eye(4), p.T_2_from_1)], np.float32).reshape(-1, 4, 4),
         "median_depth": np.array([getattr(p, n) for p in pairs for n in ("median_depth1", "median_depth2")],
@@ -108,7 +117,7 @@ def view_table(manifest: Manifest, root: str | os.PathLike | None = None,
     if not count.any():
         raise InputError(f"{manifest.path or manifest.dataset}: no view has a partner to be paired with")
     rows = {
-        "image": np.array([_absolute(root, v.image) for v in views], str),
+        "image": np.array(list(map(_absolute_under(root), (v.image for v in views))), str),
         "K": np.array([v.K for v in views], np.float32).reshape(-1, 3, 3),
         "pose": np.array([v.cam_from_world for v in views], np.float32).reshape(-1, 4, 4),
         "median_depth": np.array([v.median_depth for v in views], np.float32),
@@ -125,14 +134,17 @@ def _image_fields(section: str) -> tuple[str, ...]:
     return ("image",) if section == VIEWS else ("image1", "image2")
 
 
-def _cut_short(root: str, records: Sequence, section: str, problems: list[Problem]) -> list[Problem]:
+def _cut_short(root: str, records: Sequence, section: str, problems: list[Problem],
+               sample: set[str] | None = None) -> list[Problem]:
     """The served images that are cut short (the validator decodes, and so checks, every image
-    but a PNG, whose header it reads), each file read once; fields with a problem are passed."""
+    but a PNG, whose header it reads), each file read once; fields with a problem, and files
+    not in `sample` (when given), are passed."""
     known, cut, found = {(p.index, p.field) for p in problems if p.section == section}, {}, []
+    absolute_path = _absolute_under(root)
     for index, record in enumerate(records):
         for field in _image_fields(section):
-            if (index, field) not in known:
-                file = _absolute(root, getattr(record, field))
+            file = absolute_path(getattr(record, field)) if isinstance(getattr(record, field), str) else None
+            if (index, field) not in known and (sample is None or file in sample):
                 cut[file] = cut[file] if file in cut else incomplete_image(file, decode=False)
                 if cut[file]:
                     scene = record.scene if isinstance(record.scene, str) else None
@@ -143,7 +155,7 @@ def _cut_short(root: str, records: Sequence, section: str, problems: list[Proble
 def records_using_image(manifests: Sequence[str | os.PathLike], image: str) -> list[tuple[str, str]]:
     """(manifest, "pairs[i] (scene 's') image1") of each record of `manifests` that uses the image
     file `image`; [] when none does (or a manifest no longer reads)."""
-    image, found = os.path.abspath(image), []
+    image, found = absolute(image), []
     for source in manifests:
         try:
             manifest = read_manifest(source)
@@ -170,6 +182,7 @@ def load_checked_table(
     check_images: bool = True,
     min_size: tuple[int, int] | None = None,
     sample_views: bool = False,
+    image_sample: int | None = None,
 ) -> ViewTable:
     """Reads and validates a manifest, then the `ViewTable` of what is served.
 
@@ -183,6 +196,10 @@ def load_checked_table(
         min_size: (H, W) training size; smaller records are problems.
         sample_views: serve the manifest's views (version 2), drawn per epoch, when it has
             them; otherwise (or without views) its pairs.
+        image_sample: with `check_images`, check at most this many distinct image files, spread
+            evenly over the manifest (`sampled_images`); None: every one. Every record's values
+            are checked whatever this is; an unchecked file that turns out bad is caught when
+            the pipeline reads it (`rmd_tf.data.pipeline.load_view`).
 
     Raises:
         ManifestError: listing every problem, when the manifest cannot be served.
@@ -192,11 +209,13 @@ def load_checked_table(
     if manifest.root is None:
         raise InputError(f"manifest {manifest.dataset!r} has no path: its image paths are relative")
     use_views = sample_views and bool(manifest.views)
-    problems = validate_manifest(manifest, check_images=check_images, min_size=min_size)
+    problems = validate_manifest(manifest, check_images=check_images, min_size=min_size, image_sample=image_sample)
     section = VIEWS if use_views else PAIRS
     records = manifest.views if use_views else manifest.pairs
     if check_images:
-        problems += _cut_short(manifest.root, records, section, problems)
+        sample = None if image_sample is None else {
+            absolute(file) for file in sampled_images(image_file_names(manifest, manifest.root), image_sample)}
+        problems += _cut_short(manifest.root, records, section, problems, sample)
     # Problems of the part not served do not stop training (they are the validator's to report).
     served = [p for p in problems if p.index is None or p.section == section]
     bad = sorted({problem.index for problem in served if problem.index is not None})

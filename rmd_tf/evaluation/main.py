@@ -38,6 +38,7 @@ from absl import flags, logging
 
 from rmd_tf.cli import Stopped, run_app, stop_signals
 from rmd_tf.errors import FormatError, InputError, RmdError
+from rmd_tf.paths import as_path, is_url
 from rmd_tf.evaluation.benchmarks import (
     BENCHMARKS,
     NEEDS_NO_DATA,
@@ -160,10 +161,11 @@ def model_fingerprint(model: Path, checkpoint: str) -> str:
     digest = hashlib.sha256(f"checkpoint={checkpoint}\n".encode())
     files = [model / name for name in ("saved_model.pb", "fingerprint.pb", "flags.json")]
     files += sorted(model.rglob("*.index")) if model.is_dir() else []
-    files += [Path(f"{checkpoint}.index")] if checkpoint else []
+    files += [as_path(f"{checkpoint}.index")] if checkpoint else []
     for path in files:
         if path.is_file():
-            digest.update(f"{path.relative_to(model) if path.is_relative_to(model) else path}\n".encode())
+            inside = str(path).startswith(str(model).rstrip("/") + "/")
+            digest.update(f"{str(path)[len(str(model).rstrip('/')) + 1:] if inside else path}\n".encode())
             digest.update(hashlib.sha256(path.read_bytes()).digest())
     return digest.hexdigest()
 
@@ -215,9 +217,9 @@ def training_set_label(model: Path) -> str:
         manifests = run.read_settings().get("manifests", [])
         names = []
         for manifest in manifests:
-            path = Path(manifest) if Path(manifest).is_absolute() else run.path / manifest
+            path = as_path(manifest) if is_url(manifest) or Path(manifest).is_absolute() else run.path / manifest
             if not path.is_file():
-                path = Path(manifest)
+                path = as_path(manifest)
             names.append(json.loads(path.read_text(encoding="utf-8")).get("dataset", path.parent.name))
         return "+".join(dict.fromkeys(names)) or "?"
     except (OSError, ValueError, AttributeError):
@@ -303,14 +305,14 @@ def main(argv) -> int:
         raise InputError(f"--output_dir={output_dir} is a file, not a folder")
     folders = dict(zip(keys, data_dirs(keys, FLAGS.data_dir)))
     benchmarks, failed = open_benchmarks(keys, list(folders.values()))
-    model_sha256 = model_fingerprint(Path(FLAGS.model), FLAGS.checkpoint)
+    model_sha256 = model_fingerprint(as_path(FLAGS.model), FLAGS.checkpoint)
     from rmd_tf.predict import check_predictor, load_predictor
 
     module = load_predictor(FLAGS.model, FLAGS.checkpoint or None)
     check_predictor(module)
     predict = serving_predictor(module)
     output_dir.mkdir(parents=True, exist_ok=True)
-    labels = (FLAGS.method_name, FLAGS.supervision, FLAGS.training_set or training_set_label(Path(FLAGS.model)))
+    labels = (FLAGS.method_name, FLAGS.supervision, FLAGS.training_set or training_set_label(as_path(FLAGS.model)))
     header = f"Model: `{FLAGS.model}`; evaluated {time.strftime('%Y-%m-%d %H:%M')}."
     results, key = [], "the first benchmark"
     with stop_signals():

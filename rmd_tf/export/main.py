@@ -22,6 +22,7 @@ from absl import flags, logging
 
 from rmd_tf.cli import run_app
 from rmd_tf.errors import InputError
+from rmd_tf.paths import as_path
 from rmd_tf.run_dir import RunDir
 from rmd_tf.train.config import read_run_config
 
@@ -53,7 +54,7 @@ def main(argv) -> int:
     if Path(FLAGS.output_dir).exists():  # checked again when writing; here before the slow model load
         raise InputError(f"export folder {FLAGS.output_dir} exists already; choose a new one or remove it")
     read_run_config(RunDir(FLAGS.model_dir))  # not a run, or unreadable settings: refused before the import
-    if FLAGS.checkpoint and not Path(FLAGS.checkpoint + ".index").is_file():
+    if FLAGS.checkpoint and not as_path(FLAGS.checkpoint + ".index").is_file():
         raise InputError(f"--checkpoint={FLAGS.checkpoint}: no such checkpoint ({FLAGS.checkpoint}.index is missing)")
     # TensorFlow is imported once the inputs are checked, so `--help` and bad input are instant.
     from rmd_tf.export.deploy import export_fixed_size  # noqa: PLC0415

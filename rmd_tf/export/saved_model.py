@@ -33,6 +33,7 @@ from rmd_tf.cli import one_line
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.model import check_input_size
 from rmd_tf.model.scale import scale_transform
+from rmd_tf.paths import as_path
 from rmd_tf.train.restore import READ_ERRORS, checkpoint_damage
 
 METADATA_FILE = "rmd_tf_export.json"
@@ -160,7 +161,7 @@ def load_saved_model(path: str | os.PathLike):
         FormatError: naming saved_model.pb, fingerprint.pb or the variables file that does not
             read, else the folder with TensorFlow's reason.
     """
-    path = Path(path)
+    path = as_path(path)
     fingerprint = path / "fingerprint.pb"
     if fingerprint.is_file():  # TensorFlow would log a traceback for a damaged one and go on
         try:

@@ -2,22 +2,28 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
 import platform
+from collections.abc import Sequence
 from pathlib import Path
 
 import keras
 import tensorflow as tf
 from absl import logging
 
-from rmd_tf.data.manifest import read_manifest
-from rmd_tf.data.pipeline import make_dataset
+from rmd_tf.cli import one_line
+from rmd_tf.data.manifest import Manifest, read_manifest
+from rmd_tf.data.pipeline import load_tables, make_dataset
+from rmd_tf.data.view_tables import ViewTable
 from rmd_tf.errors import InputError
 from rmd_tf.model import build_relative_depthnet, synchronize_batch_norm
 from rmd_tf.train.config import DataConfig, OptimizerConfig, RuntimeConfig, TrainConfig, check_manifests_exist
+from rmd_tf.paths import RemotePath, as_path
 from rmd_tf.train.schedule import paper_learning_rate
+from rmd_tf.train.workers import WorkerRole
 
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
@@ -116,11 +122,22 @@ def make_strategy(config: RuntimeConfig) -> tf.distribute.Strategy:
             devices = [d.name for d in tf.config.list_logical_devices("CPU")]
         return tf.distribute.MirroredStrategy(devices)
     if config.strategy == "multi_worker":
+        # TF_CONFIG was read and checked before (`rmd_tf.train.workers`); this connects the
+        # workers, waiting for every one of them. TensorFlow logs a line per all-reduce it traces.
+        tf.get_logger().setLevel("WARNING")
         return tf.distribute.MultiWorkerMirroredStrategy()
     if config.strategy == "tpu":
-        resolver = tf.distribute.cluster_resolver.TPUClusterResolver(tpu=config.tpu)
-        tf.config.experimental_connect_to_cluster(resolver)
-        tf.tpu.experimental.initialize_tpu_system(resolver)
+        # No TPU is bad input, not a bug: ValueError without --tpu, OSError for a name that does not
+        # resolve, OpError for an address that answers but is no TPU.
+        try:
+            resolver = tf.distribute.cluster_resolver.TPUClusterResolver(tpu=config.tpu)
+            tf.config.experimental_connect_to_cluster(resolver)
+            tf.tpu.experimental.initialize_tpu_system(resolver)
+        except (ValueError, OSError, tf.errors.OpError) as error:
+            reason = one_line(error, 300) or type(error).__name__
+            raise InputError(f"--strategy=tpu: no TPU to connect to with --tpu={config.tpu!r} ({reason}); "
+                             "name a TPU or its grpc:// address with --tpu, or use --strategy=default "
+                             "or mirrored") from error
         return tf.distribute.TPUStrategy(resolver)
     raise InputError(f"unknown strategy {config.strategy!r}")
 
@@ -156,11 +173,28 @@ def build_optimizer(
     return optimizer
 
 
+def manifest(path: str) -> Manifest:
+    """The manifest at `path`, read once per version of the file: start-up asks for each manifest
+    several times (the epoch size, the steps, the data), and the paper's union is ~122k records."""
+    file = as_path(path)
+    try:
+        version = (file.stat_size(),) if isinstance(file, RemotePath) else (file.stat().st_mtime_ns, file.stat().st_size)
+    except OSError:
+        return read_manifest(path)  # which names the file
+    return _read_manifest(os.fspath(file), version)
+
+
+@functools.lru_cache(maxsize=16)
+def _read_manifest(path: str, version: tuple) -> Manifest:
+    del version  # part of the cache key only
+    return read_manifest(path)
+
+
 def views_per_scene(config: DataConfig) -> list[int | None]:
     """Per manifest: --views_per_scene for the moving-camera data sets, None (every pair) otherwise."""
     chosen = []
     for path in config.manifests:
-        dataset = read_manifest(path).dataset
+        dataset = manifest(path).dataset
         chosen.append(config.views_per_scene if dataset in config.views_per_scene_datasets else None)
     return chosen
 
@@ -170,13 +204,13 @@ def pairs_per_epoch(config: DataConfig) -> int:
     with a view that has a partner, for a manifest with views)."""
     total = 0
     for path, views in zip(config.manifests, views_per_scene(config)):
-        manifest = read_manifest(path)
+        read = manifest(path)
         if views is None:
-            total += len(manifest.pairs)
-        elif manifest.views:
-            total += views * len({view.scene for view in manifest.views if view.partners})
+            total += len(read.pairs)
+        elif read.views:
+            total += views * len({view.scene for view in read.views if view.partners})
         else:
-            total += views * len({pair.scene for pair in manifest.pairs})
+            total += views * len({pair.scene for pair in read.pairs})
     return total
 
 
@@ -188,9 +222,25 @@ def total_steps(config: TrainConfig) -> int:
     return schedule.epochs * max(1, math.ceil(pairs_per_epoch(config.data) / config.data.pipeline.batch_size))
 
 
-def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:
-    """The mixed, augmented pair batches, starting `skip_pairs` into the stream."""
+def image_sample(config: DataConfig) -> int | None:
+    """How many image files per manifest are checked before the first step (None: all)."""
+    return None if config.startup_image_checks < 0 else config.startup_image_checks
+
+
+def check_data(config: DataConfig) -> list[ViewTable]:
+    """Every manifest read and validated (every record's values, a sample of its image files):
+    the tables `build_dataset` serves. Numpy only: it runs before the workers connect."""
     check_manifests_exist(config)
+    return load_tables([manifest(path) for path in config.manifests], config.pipeline, config.skip_bad_records,
+                       views_per_scene=views_per_scene(config), image_sample=image_sample(config))
+
+
+def build_dataset(config: DataConfig, skip_pairs: int, tables: Sequence[ViewTable] | None = None,
+                  shard: tuple[int, int] = (0, 1), replicas_per_shard: int = 1) -> tf.data.Dataset:
+    """The mixed, augmented pair batches, starting `skip_pairs` into the stream: all of each batch,
+    or a worker's `shard` of it (`rmd_tf.data.pipeline.shard_positions`)."""
+    if tables is None:
+        tables = check_data(config)
     mixing = ("union at natural sizes" if config.manifest_mixing == "union"
               else f"weights {config.manifest_weights or 'equal'}")
     logging.info("data: %s, %s", config.manifests, mixing)
@@ -202,4 +252,24 @@ def build_dataset(config: DataConfig, skip_pairs: int) -> tf.data.Dataset:
         views_per_scene=views_per_scene(config),
         skip_pairs=skip_pairs,
         mixing=config.manifest_mixing,
+        shard=shard,
+        image_sample=image_sample(config),
+        replicas_per_shard=replicas_per_shard,
+        tables=tables,
     )
+
+
+def distribute_dataset(strategy: tf.distribute.Strategy, role: WorkerRole, config: DataConfig, skip_pairs: int,
+                       tables: Sequence[ViewTable]):
+    """The batches as the strategy's replicas take them. Several workers: each builds and reads
+    its own shard of every batch (nothing of the others' is decoded); one: the whole batch split
+    over its replicas, as before."""
+    if role.count == 1:
+        return strategy.experimental_distribute_dataset(build_dataset(config, skip_pairs, tables))
+
+    def per_worker(context: tf.distribute.InputContext) -> tf.data.Dataset:
+        replicas = context.num_replicas_in_sync // context.num_input_pipelines
+        return build_dataset(config, skip_pairs, tables, (context.input_pipeline_id, context.num_input_pipelines),
+                             replicas)
+
+    return strategy.distribute_datasets_from_function(per_worker)

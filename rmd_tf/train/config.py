@@ -13,7 +13,7 @@ Flag names stay flat (`--height`, `--photometric_weight`): `rmd_tf.config_flags`
 flag per field, and a run's flags.json holds the same flat names. Defaults are the paper's
 ("Implementation Details"): Adam, lr 1e-4 decayed as lr (1 - it / max_it)^0.9, 25 epochs,
 512x256, batch 12 pairs, λ_ph 0.15, λ_ssim 0.85, λ_gc 0.1, λ_s 0.01 / s, c 5, 40 views per
-Mannequin scene.
+Mannequin scene, several manifests trained on as their union at natural sizes (MC + KITTI).
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ from rmd_tf import config_flags
 from rmd_tf.config_flags import setting
 from rmd_tf.data.config import PipelineConfig
 from rmd_tf.loss_config import LossConfig
-from rmd_tf.errors import InputError
+from rmd_tf.errors import FormatError, InputError
 from rmd_tf.run_dir import RunDir
+from rmd_tf.paths import absolute, is_file, is_url, join
 
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 STRATEGIES = ("default", "mirrored", "multi_worker", "tpu")
@@ -40,17 +41,20 @@ class DataConfig:
     """What is trained on, and how pairs are prepared."""
 
     manifests: list = setting(
-        default_factory=list, help="Comma-separated manifest files to train on (see WORKSPACE.md)."
+        default_factory=list, help="Comma-separated manifest files to train on (see WORKSPACE.md): local paths or "
+                                   "bucket URLs (gs://...), with their images beside them."
     )
     manifest_weights: list = setting(
         default_factory=list, item_type=float,
-        help="Mixing weight of each manifest (default: equal), e.g. 1,1 for MC+KITTI balanced; with "
-             "--manifest_mixing=weights only.",
+        help="Mixing weight of each manifest, e.g. 1,1 for MC+KITTI balanced: given, the manifests are mixed "
+             "by these weights (--manifest_mixing=weights; not with union).",
     )
     manifest_mixing: str = setting(
-        "weights", "How several manifests are mixed: weights (each pair from a manifest drawn by "
-                   "--manifest_weights) | union (each epoch the union of the manifests' epochs at their natural "
-                   "sizes, shuffled together: the paper's MC + KITTI, what its flag files use).",
+        "union", "How several manifests are mixed: union (each epoch the union of the manifests' epochs at their "
+                 "natural sizes, shuffled together: the paper's MC + KITTI) | weights (each pair from a manifest "
+                 "drawn by --manifest_weights, equal when not given). Not given: weights when --manifest_weights "
+                 "is, the mixing a resumed run was started with (weights for a flags.json from before the "
+                 "union), else union.",
         choices=("weights", "union"),
     )
     views_per_scene: int = setting(
@@ -62,7 +66,15 @@ class DataConfig:
         help="Manifest data-set names that --views_per_scene applies to.",
     )
     skip_bad_records: bool = setting(
-        False, "Skip manifest records that fail validation (reported) instead of refusing to start."
+        False, "Skip manifest records that fail validation (reported) instead of refusing to start; an image "
+               "found unreadable during training is then dropped with a warning naming it."
+    )
+    startup_image_checks: int = setting(
+        200, "Image files per manifest checked (exist, size, format, whole) before the first step: a sample "
+             "spread evenly over the manifest; -1 checks every one. Every record's values are always checked; "
+             "an unchecked image that turns out bad stops the run naming it when it is read (or is dropped "
+             "with --skip_bad_records). rmd-validate-manifest checks every image.",
+        lower_bound=-1,
     )
     pipeline: PipelineConfig = dataclasses.field(default_factory=PipelineConfig)
 
@@ -128,7 +140,8 @@ class RuntimeConfig:
                 "$RMD_TF_XLA_CACHE_DIR when set, else none (off); about 10 MB per size and precision.",
     )
     strategy: str = setting(
-        "default", "tf.distribute strategy: default | mirrored | multi_worker | tpu.", choices=STRATEGIES
+        "default", "tf.distribute strategy: default | mirrored | multi_worker (one rmd-train per machine, "
+                   "TF_CONFIG naming the cluster; docs/training.md) | tpu.", choices=STRATEGIES
     )
     devices: list = setting(
         default_factory=list, help="Devices for --strategy=mirrored (default: all GPUs, else the CPU)."
@@ -144,7 +157,8 @@ class RunConfig:
     """The run folder and what is written into it, and when a run gives up."""
 
     model_dir: str = setting(
-        "", "Run folder: checkpoints, flags.json, TensorBoard logs. Rerunning the same command resumes."
+        "", "Run folder: checkpoints, flags.json, TensorBoard logs; a local path or a bucket URL (gs://...). "
+            "Rerunning the same command resumes."
     )
     checkpoint_every_steps: int = setting(500, "Steps between checkpoints.", lower_bound=1)
     keep_checkpoints: int = setting(
@@ -192,14 +206,36 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
 
 
 def from_flags(flag_values: flags.FlagValues = flags.FLAGS) -> TrainConfig:
-    """The TrainConfig of the parsed flags."""
-    return config_flags.from_flags(TrainConfig, flag_values)
+    """The TrainConfig of the parsed flags; --manifest_mixing, when not given, as `implied_mixing`."""
+    config = config_flags.from_flags(TrainConfig, flag_values)
+    if "manifest_mixing" in flag_values and not flag_values["manifest_mixing"].present:
+        config = config_flags.override(config, manifest_mixing=implied_mixing(config))
+    return config
+
+
+def implied_mixing(config: TrainConfig) -> str:
+    """The mixing of a command that does not name one: weights when --manifest_weights is given;
+    else the one the run in --model_dir was started with, so that rerunning its command resumes it
+    as it began (a flags.json without the setting predates the union: weights, its default then);
+    else union, the paper's."""
+    if config.data.manifest_weights:
+        return "weights"
+    run = RunDir(config.run.model_dir) if config.run.model_dir else None
+    if run is not None and run.flags_file.is_file():
+        try:
+            saved = run.read_settings()
+        except FormatError:
+            return config.data.manifest_mixing  # refused with its reason by check_before_start
+        mixing = saved.get("manifest_mixing", "weights")
+        if mixing in ("weights", "union"):
+            return mixing
+    return config.data.manifest_mixing
 
 
 def check_manifests_exist(config: DataConfig) -> None:
     """Refuses a manifest path that names no file (InputError naming it)."""
     for path in config.manifests:
-        if not os.path.isfile(path):
+        if not is_file(path):
             raise InputError(f"manifest {path} does not exist")
 
 
@@ -248,12 +284,16 @@ def write_run_config(run: RunDir, config: TrainConfig) -> None:
 
 
 def _to_run_folder(run: RunDir, path: str) -> str:
+    if is_url(path) or is_url(run.path):  # a bucket: stored whole (a relative path cannot cross schemes)
+        return absolute(path)
     return Path(os.path.relpath(os.path.abspath(path), os.path.abspath(run.path))).as_posix()
 
 
 def _from_run_folder(run: RunDir, path: str) -> str:
-    if os.path.isabs(path):
+    if os.path.isabs(path) or is_url(path):
         return path
+    if is_url(run.path):
+        return join(run.path, path)
     in_run = os.path.normpath(os.path.join(run.path, path))
     if not os.path.exists(in_run) and os.path.exists(path):
         logging.warning("%s: manifest %s is relative to the working directory (a flags.json written "
@@ -265,7 +305,7 @@ def _from_run_folder(run: RunDir, path: str) -> str:
 def resolved_settings(config: TrainConfig) -> dict[str, Any]:
     """The flat settings with the manifests as absolute paths: one manifest, however spelt, compares equal."""
     settings = config_flags.to_flat_dict(config)
-    settings["manifests"] = [os.path.abspath(path) for path in settings["manifests"]]
+    settings["manifests"] = [absolute(path) for path in settings["manifests"]]
     return settings
 
 

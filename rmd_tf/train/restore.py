@@ -13,6 +13,7 @@ from absl import logging
 from rmd_tf.cli import one_line
 from rmd_tf.errors import FormatError
 from rmd_tf.model import build_relative_depthnet
+from rmd_tf.paths import as_path
 from rmd_tf.run_dir import CHECKPOINT_STATE, RunDir, checkpoint_step
 from rmd_tf.train.config import TrainConfig, read_run_config
 
@@ -103,8 +104,9 @@ def checkpoint_damage(path: str) -> str | None:
     files missing or shorter than the index says.
     """
     index = f"{path}.index"
-    data = ", ".join(sorted(glob.glob(glob.escape(path) + ".data-*"))) or f"{path}.data-*"
-    if not Path(index).is_file():
+    prefix = as_path(path)
+    data = ", ".join(sorted(str(p) for p in prefix.parent.glob(glob.escape(prefix.name) + ".data-*"))) or f"{path}.data-*"
+    if not as_path(index).is_file():
         return f"{index} is missing"
     try:
         reader = tf.train.load_checkpoint(path)

@@ -13,6 +13,11 @@ State kept in the run folder (`rmd_tf.run_dir.RunDir`):
 The data position is restored exactly: the pipeline is rebuilt starting
 batches_seen batches into its deterministic stream, so a resumed run sees the
 pairs an uninterrupted run would have seen.
+
+With several workers (`rmd_tf.train.workers`) the chief alone writes the run folder; every other
+worker writes the same things to a temporary folder of its own, deleted when it exits. The
+workers agree after every step whether one of them was asked to stop (a signal, the time limit),
+so all save the same step and stop together; one that is lost stops the others (`WorkerLost`).
 """
 
 from __future__ import annotations
@@ -34,7 +39,11 @@ from rmd_tf.run_dir import RunDir
 from rmd_tf.train import components
 from rmd_tf.train.batch_norm import BatchNormRecalibrator, distinct_batches
 from rmd_tf.train.config import TrainConfig, check_before_start, differences, read_run_config, resolved_settings, write_run_config
-from rmd_tf.train.step import TrainStep, loss_from_outputs, network_input, split_views
+from rmd_tf.train.cluster import LOST_WORKER_ERRORS, StopVote, lost_message
+from rmd_tf.train.progress import StepRate, duration, remaining_seconds
+from rmd_tf.train.step import TrainStep
+from rmd_tf.train.summaries import write_images, write_scalars
+from rmd_tf.train.workers import SINGLE, WorkerFolder, WorkerRole
 
 # Signals that stop a run with a checkpoint at the current step (preemption, Ctrl-C).
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
@@ -44,51 +53,35 @@ class TrainingError(RmdError):
     """Training cannot go on (repeated bad steps, training data that cannot be read)."""
 
 
-def _normalise(image: tf.Tensor) -> tf.Tensor:
-    low = tf.reduce_min(image, axis=[1, 2, 3], keepdims=True)
-    high = tf.reduce_max(image, axis=[1, 2, 3], keepdims=True)
-    return tf.math.divide_no_nan(image - low, high - low)
-
-
-def _duration(seconds: float) -> str:
-    seconds = int(max(seconds, 0))
-    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
-
-
-class StepRate:
-    """Steps per second from the end of this process's first step on: the first step traces and
-    compiles the step function (tens of seconds on a CPU), which would drag the rate and inflate
-    the ETA for most of a short run."""
-
-    def __init__(self):
-        self.first: tuple[int, float] | None = None  # (step, time) when the first step ended
-
-    def update(self, step: int, now: float) -> float | None:
-        """The rate after step `step` ended at `now`; None after the first step (no rate yet)."""
-        if self.first is None:
-            self.first = (step, now)
-            return None
-        return (step - self.first[0]) / max(now - self.first[1], 1e-9)
+class WorkerLost(TrainingError):
+    """Another worker of a multi-worker run died or cannot be reached: every worker stops."""
 
 
 class Trainer:
     """Builds everything a run needs from a TrainConfig and runs it to max_steps."""
 
-    def __init__(self, config: TrainConfig):
+    def __init__(self, config: TrainConfig, role: WorkerRole = SINGLE, tables=None):
+        """`role`: this process among the workers (`rmd_tf.train.workers.role_for`); `tables`: the
+        manifests' checked tables when made already (`components.check_data`)."""
         if not config.data.manifests:
             raise RmdError("no --manifests given")
         if not config.run.model_dir:
             raise RmdError("no --model_dir given")
         self.config = config
-        self.run_dir = RunDir(config.run.model_dir)
-        self.stop_requested = False
+        self.role = role
+        self.tables = tables
+        self.source_run = RunDir(config.run.model_dir)  # the run folder: resumed from, written by the chief
+        self.worker_folder = None if role.is_chief else WorkerFolder(role)
+        self.run_dir = self.source_run if role.is_chief else RunDir(self.worker_folder.path)
+        self.stop_requested = False  # by a signal to this process
+        self._agreed_stop = False  # several workers: by a signal to any of them, as voted after a step
         self.stop_signal: str | None = None  # "SIGTERM" or "SIGINT" once one asked the run to stop
         self.time_limit_reached = False
 
     # ---------------------------------------------------------------- setup
     def _report_changed_settings(self) -> None:
         """Warns about each setting that differs from the run's flags.json (manifests compared resolved)."""
-        if self.run_dir.is_run():
+        if self.role.is_chief and self.run_dir.is_run():
             saved = resolved_settings(read_run_config(self.run_dir))
             for key, (was, now) in differences(saved, resolved_settings(self.config)).items():
                 logging.warning("setting %s changed since this run started: was %r, now %r", key, was, now)
@@ -111,36 +104,34 @@ class Trainer:
             self.batches_seen = tf.Variable(0, dtype=tf.int64, trainable=False, name="batches_seen")
             self.nonfinite_steps = tf.Variable(0, dtype=tf.int64, trainable=False, name="nonfinite_steps")
         self.step_fn = TrainStep(
-            self.model,
-            self.optimizer,
-            config.loss,
-            global_batch_size=pipeline.batch_size,
-            jit_compile=runtime.jit_compile,
-            loss_jit_compile=runtime.loss_jit_compile,
-            strategy=self.strategy,
-            shared_loss_parts=runtime.shared_loss_parts,
-        )
-        checkpoint = tf.train.Checkpoint(
-            model=self.model,
-            optimizer=self.optimizer,
-            batches_seen=self.batches_seen,
-            nonfinite_steps=self.nonfinite_steps,
-        )
+            self.model, self.optimizer, config.loss, global_batch_size=pipeline.batch_size,
+            jit_compile=runtime.jit_compile, loss_jit_compile=runtime.loss_jit_compile, strategy=self.strategy,
+            shared_loss_parts=runtime.shared_loss_parts)
+        checkpoint = tf.train.Checkpoint(model=self.model, optimizer=self.optimizer, batches_seen=self.batches_seen,
+                                         nonfinite_steps=self.nonfinite_steps)
+        # Another worker keeps one checkpoint: its copies are deleted at exit anyway.
         self.manager = tf.train.CheckpointManager(
-            checkpoint, str(self.run_dir.checkpoints), max_to_keep=run.keep_checkpoints
-        )
-        self.resumed_from = self.manager.latest_checkpoint
+            checkpoint, str(self.run_dir.checkpoints), max_to_keep=run.keep_checkpoints if self.role.is_chief else 1)
+        # Every worker resumes from the run folder's newest checkpoint (the chief's).
+        self.resumed_from = self.manager.latest_checkpoint if self.role.is_chief else self.source_run.latest_checkpoint()
         if self.resumed_from:
             self._restore(checkpoint)
         self.start_step = self.step
         self._bn_batches = None  # un-augmented batches for the statistics, built at the first save
-        dataset = components.build_dataset(config.data, int(self.batches_seen.numpy()) * pipeline.batch_size)
-        self.dataset = self.strategy.experimental_distribute_dataset(dataset)
+        if self.tables is None:  # one process (several workers have checked before they connected)
+            self.tables = components.check_data(config.data)
+        self.dataset = components.distribute_dataset(
+            self.strategy, self.role, config.data, int(self.batches_seen.numpy()) * pipeline.batch_size, self.tables)
+        if self.role.count > 1:
+            self._stop_votes = StopVote(self.strategy)
         logging.info(
-            "precision %s, strategy %s (%d replica(s)), %d steps of %d pairs at %dx%d, XLA cache %s",
+            "precision %s, strategy %s (%d replica(s)%s), %d steps of %d pairs at %dx%d, XLA cache %s",
             self.precision,
             runtime.strategy,
             self.strategy.num_replicas_in_sync,
+            "" if self.role.count == 1 else (f" on {self.role.count} workers; this is {self.role.name}, "
+                                             + ("the chief: it writes the run folder" if self.role.is_chief else
+                                                f"writing to {self.run_dir.path}, deleted at exit")),
             self.max_steps,
             pipeline.batch_size,
             pipeline.height,
@@ -194,7 +185,7 @@ class Trainer:
         run = self.config.run
         wanted = min(run.bn_recalibration_batches if final else run.checkpoint_bn_recalibration_batches,
                      self.epoch_batches)
-        if wanted and self.stop_requested:
+        if wanted and self.stopping_for_signal:
             self.manager.save(checkpoint_number=self.step)
         used = self._recalibrate_batch_norm(wanted) if wanted else 0
         path = self.manager.save(checkpoint_number=self.step)
@@ -214,30 +205,6 @@ class Trainer:
         logging.warning("%s: saving a checkpoint after this step, then stopping", self.stop_signal)
         self.stop_requested = True
 
-    # -------------------------------------------------------------- summaries
-    def _scalars(self, logs: dict, steps_per_second: float | None) -> None:
-        with self.writer.as_default(step=self.step):
-            for name, value in logs.items():  # "loss", every term of `TERMS` and each per scale
-                if name != "finite":
-                    tf.summary.scalar(f"loss/{name}", value)
-            tf.summary.scalar("learning_rate", self.optimizer.learning_rate)
-            if steps_per_second is not None:
-                tf.summary.scalar("speed/steps_per_second", steps_per_second)
-                tf.summary.scalar("speed/images_per_second", steps_per_second * self.images_per_step)
-            tf.summary.scalar("nonfinite_steps", self.nonfinite_steps)
-
-    def _images(self, batch) -> None:
-        local = self.strategy.experimental_local_results(batch)[0]
-        outputs = self.model(network_input(local), training=False)
-        relative = split_views(outputs, local)[0]
-        result = loss_from_outputs(local, outputs, self.config.loss)
-        with self.writer.as_default(step=self.step):
-            tf.summary.image("input", local["image1"], max_outputs=2)
-            tf.summary.image("relative_depth", _normalise(tf.cast(relative[0], tf.float32)), max_outputs=2)
-            tf.summary.image("real_depth", _normalise(tf.math.log(result.outputs["depth1"])), max_outputs=2)
-            tf.summary.image("reconstruction", tf.clip_by_value(result.outputs["reconstruction1"], 0, 1), max_outputs=2)
-            tf.summary.image("mask", result.outputs["mask1"], max_outputs=2)
-
     # ------------------------------------------------------------------- loop
     def run(self) -> dict:
         """Trains to max_steps (or until SIGTERM or SIGINT); returns the final step, the last losses
@@ -246,20 +213,29 @@ class Trainer:
         Nothing is written before `_build` has checked everything that can refuse the run.
         """
         started = time.monotonic()
-        self._build()
-        self._report_changed_settings()
-        previous = {number: signal.signal(number, self._on_stop_signal) for number in STOP_SIGNALS}
         try:
-            write_run_config(self.run_dir, self.config)
-            self.writer = tf.summary.create_file_writer(str(self.run_dir.summaries))
+            self._build()
+            self._report_changed_settings()
+            previous = {number: signal.signal(number, self._on_stop_signal) for number in STOP_SIGNALS}
             try:
-                # setup_seconds: building the model, the optimizer, the data and the step, and restoring
-                return {**self._loop(), "setup_seconds": self._loop_started - started}
+                write_run_config(self.run_dir, self.config)
+                self.writer = tf.summary.create_file_writer(str(self.run_dir.summaries))
+                try:
+                    # setup_seconds: building the model, the optimizer, the data and the step, and restoring
+                    return {**self._loop(), "setup_seconds": self._loop_started - started}
+                except LOST_WORKER_ERRORS as error:
+                    if self.role.count == 1:
+                        raise
+                    latest = self.source_run.latest_checkpoint() if self.role.is_chief else None
+                    raise WorkerLost(lost_message(self.role, self.step, error, latest)) from error
+                finally:
+                    self.writer.flush()
             finally:
-                self.writer.flush()
+                for number, handler in previous.items():
+                    signal.signal(number, handler)
         finally:
-            for number, handler in previous.items():
-                signal.signal(number, handler)
+            if self.worker_folder is not None:
+                self.worker_folder.close()
 
     def _recalibrate_batch_norm(self, count: int) -> int:
         """Batch-norm statistics for the current weights over `count` un-augmented batches; returns
@@ -268,7 +244,7 @@ class Trainer:
         try:
             if self._bn_batches is None:
                 data = override(self.config.data, augment=False)
-                dataset = self.strategy.experimental_distribute_dataset(components.build_dataset(data, 0))
+                dataset = components.distribute_dataset(self.strategy, self.role, data, 0, self.tables)
                 self._bn_batches = (dataset, BatchNormRecalibrator(self.model, self.strategy))
             dataset, recalibrate = self._bn_batches
             start = time.monotonic()
@@ -276,6 +252,11 @@ class Trainer:
             # alone, so a resumed run ends with those of an uninterrupted one.
             used = recalibrate(iter(dataset), count)
         except (tf.errors.InvalidArgumentError, tf.errors.DataLossError, tf.errors.NotFoundError, FormatError) as error:
+            if self.role.count > 1:  # the others are in the statistics' collectives: this worker cannot skip them
+                what = unreadable_data(getattr(error, "message", None) or str(error), self.config.data.manifests)
+                raise TrainingError(f"{self.role.name}: reading the data for the batch-norm statistics failed at "
+                                    f"step {self.step}: {what}; every worker stops, rerun their commands to resume "
+                                    "once the file is fixed") from error
             logging.warning("batch-norm statistics not recomputed at step %d (reading the data failed: %s); "
                             "this checkpoint keeps the moving averages", self.step, type(error).__name__)
             self._bn_batches = None
@@ -285,11 +266,7 @@ class Trainer:
 
     def _remaining_seconds(self, step: int, rate: float, elapsed: float) -> float:
         """Seconds to max_steps at the current rate, or to the time limit when that comes first."""
-        remaining = (self.max_steps - step) / max(rate, 1e-9)
-        max_minutes = self.config.schedule.max_minutes
-        if max_minutes:
-            remaining = min(remaining, max(60.0 * max_minutes - elapsed, 0.0))
-        return remaining
+        return remaining_seconds(self.max_steps, step, rate, elapsed, self.config.schedule.max_minutes)
 
     def _next_batch(self, iterator):
         """The next batch; an image that cannot be read ends the run naming it (and its records,
@@ -299,7 +276,10 @@ class Trainer:
             return next(iterator)
         except (tf.errors.InvalidArgumentError, tf.errors.DataLossError, tf.errors.NotFoundError) as error:
             what = unreadable_data(error.message or type(error).__name__, self.config.data.manifests)
-            if self.step > self.start_step:
+            if self.role.count > 1:  # the other workers are in the step's collectives: no save can join them
+                then = (f"{self.role.name} stops, and so do the others; the run folder's last checkpoint stays: "
+                        "rerun every worker's command to resume")
+            elif self.step > self.start_step:
                 then = f"Checkpoint: {self.save() or self.manager.latest_checkpoint}; rerun the same command to resume"
             elif self.resumed_from:
                 then = f"Nothing was trained since {self.resumed_from}, which is kept; rerun the same command to resume"
@@ -308,25 +288,51 @@ class Trainer:
             raise TrainingError(f"reading the training data failed after step {self.step}: {what}. "
                                 f"{then} once the file is fixed or its record left out.") from error
 
+    def _stopping(self) -> bool:
+        """Whether to stop before the next step: asked by a signal or the time limit, on this
+        worker or (several workers) any other, so that all stop after the same step."""
+        if self.role.count > 1:
+            asked = self._stop_votes(self.stop_requested and self.stop_signal == "SIGTERM",
+                                     self.stop_requested and self.stop_signal == "SIGINT", self.time_limit_reached)
+            if asked and asked[0] != "time limit":
+                if not self.stop_requested:
+                    logging.warning("%s: another worker was sent %s: saving a checkpoint, then stopping",
+                                    self.role.name, asked[0])
+                self._agreed_stop, self.stop_signal = True, self.stop_signal or asked[0]
+            elif asked:
+                self.time_limit_reached = True
+        return self.stopping_for_signal or self.time_limit_reached
+
+    @property
+    def stopping_for_signal(self) -> bool:
+        """Whether the run stops for a signal: one to this process or, with several workers, one to
+        any of them as voted after the last step. Every choice that changes what a save runs
+        (collectives included) follows the vote, so the workers never run different ones."""
+        return self.stop_requested if self.role.count == 1 else self._agreed_stop
+
     def _progress(self, logs: dict, step: int, rate: float | None, elapsed: float) -> None:
         """The console line: step, total loss, each term of `TERMS`, speed and ETA (from the steps
         after the first, `StepRate`; none yet after the first)."""
+        if not self.role.is_chief:
+            return
         terms = " ".join(f"{name} {float(logs[name]):.4f}" for name in TERMS)
         if rate is None:
             speed = "img/s and ETA after the next step"
         else:
             speed = (f"{rate * self.images_per_step:.2f} img/s  "
-                     f"ETA {_duration(self._remaining_seconds(step, rate, elapsed))}")
+                     f"ETA {duration(self._remaining_seconds(step, rate, elapsed))}")
         logging.info("step %d/%d  loss %.4f  (%s)  %s", step, self.max_steps, float(logs["loss"]), terms, speed)
 
     def _loop(self) -> dict:
         run, max_minutes = self.config.run, self.config.schedule.max_minutes
-        consecutive_bad, logs, rate, first_step_seconds = 0, {}, None, None
+        consecutive_bad, logs, rate, first_step_seconds, first_batch_seconds = 0, {}, None, None, None
         start = self._loop_started = time.monotonic()
         last_log, step_rate = start, StepRate()
         iterator = iter(self.dataset)
-        while self.step < self.max_steps and not (self.stop_requested or self.time_limit_reached):
+        while self.step < self.max_steps and not self._stopping():
             batch = self._next_batch(iterator)
+            if first_batch_seconds is None:
+                first_batch_seconds = time.monotonic() - start
             logs = self.step_fn(batch)
             self.batches_seen.assign_add(1)
             if not bool(logs["finite"]):
@@ -353,9 +359,11 @@ class Trainer:
                 logging.info("first step in %.1f s (tracing and compiling the step function included; "
                              "the rate and ETA leave it out)", first_step_seconds)
             if step % run.summary_every_steps == 0:
-                self._scalars(logs, rate)
+                write_scalars(self.writer, step, logs, self.optimizer.learning_rate, self.nonfinite_steps, rate,
+                              self.images_per_step)
             if step % run.image_summary_every_steps == 0:
-                self._images(batch)
+                write_images(self.writer, step, self.model, self.strategy.experimental_local_results(batch)[0],
+                             self.config.loss)
             if step % run.checkpoint_every_steps == 0:
                 self.save()
             if max_minutes and now - start >= 60.0 * max_minutes and step < self.max_steps:
@@ -364,11 +372,13 @@ class Trainer:
             if now - last_log >= run.log_every_seconds or step == self.max_steps:
                 last_log = now
                 self._progress(logs, step, rate, now - start)
-        saved = self.save(final=not self.stop_requested)
-        logging.info("%s at step %d: %s", "stopped" if self.stop_requested else "finished", self.step, saved)
+        saved = self.save(final=not self.stopping_for_signal)
+        if self.role.count > 1:  # every worker saved: they leave together (none sees the others vanish)
+            self._stop_votes.barrier()
+        logging.info("%s at step %d: %s", "stopped" if self.stopping_for_signal else "finished", self.step, saved)
         return {
             "step": self.step,
-            "stopped": self.stop_requested,
+            "stopped": self.stopping_for_signal,
             "stopped_by": self.stop_signal,
             "time_limit_reached": self.time_limit_reached,
             "checkpoint": saved,
@@ -378,5 +388,7 @@ class Trainer:
             # from the loop's start to the end of this process's first step (tracing, compiling, the
             # first batch); None when no step ran
             "first_step_seconds": first_step_seconds,
+            # from the loop's start to the first batch (the pipeline's start and the first decodes)
+            "first_batch_seconds": first_batch_seconds,
             **{k: float(v) for k, v in logs.items() if k != "finite"},
         }

@@ -45,8 +45,11 @@ def pair_batches(manifest, size=2):
 def test_an_early_checkpoint_scores_as_its_weights_with_fresh_statistics(data, tmp_path, monkeypatch):
     train, held_out = data
     run = tmp_path / "run"
+    # weights mixing: one manifest's stream in its own order, so that the trainer's first batches
+    # group the pairs as `pair_batches` does (the union reshuffles them; batch-norm statistics
+    # averaged over other groupings differ by a few percent at this size)
     config = tiny_config(train, run, max_steps=3, checkpoint_every_steps=2, learning_rate=1e-3,
-                         checkpoint_bn_recalibration_batches=8, bn_recalibration_batches=50)
+                         checkpoint_bn_recalibration_batches=8, bn_recalibration_batches=50, manifest_mixing="weights")
     Trainer(config).run()
     # 4 pairs in batches of 2: 2 distinct batches, however many were asked for.
     listed = json.loads((run / "checkpoints" / "bn_statistics.json").read_text())

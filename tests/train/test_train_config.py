@@ -26,7 +26,7 @@ EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
 RMD_TRAIN_FLAGS = {
     "manifests": ("list", []),
     "manifest_weights": ("list", []),
-    "manifest_mixing": ("enum", "weights"),  # added with the union of manifests (the paper's MC + KITTI)
+    "manifest_mixing": ("enum", "union"),  # added with the union of manifests; the paper's default since #30
     "model_dir": ("string", ""),
     "height": ("int", 256),
     "width": ("int", 512),
@@ -63,6 +63,7 @@ RMD_TRAIN_FLAGS = {
     "tpu": ("string", ""),
     "seed": ("int", 0),
     "skip_bad_records": ("bool", False),
+    "startup_image_checks": ("int", 200),  # added with multi-worker training (#29): a sample, not every image
     "checkpoint_every_steps": ("int", 500),
     "keep_checkpoints": ("int", 3),
     "summary_every_steps": ("int", 50),
@@ -258,3 +259,40 @@ def test_weights_and_the_union_are_refused_together_before_anything_starts(tmp_p
         check_before_start(config)
     check_before_start(override(config, manifest_weights=[]))
     assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------------------ how several manifests are mixed (#30)
+def test_several_manifests_without_a_mixing_train_on_their_union_and_weights_select_weights():
+    two = "--manifests=mc/manifest.json,kitti/manifest.json"
+    assert from_flags(train_flags(two)).data.manifest_mixing == "union"  # the paper's MC + KITTI
+    weighted = from_flags(train_flags(two, "--manifest_weights=1,1"))
+    assert weighted.data.manifest_mixing == "weights" and weighted.data.manifest_weights == [1.0, 1.0]
+    assert from_flags(train_flags(two, "--manifest_mixing=weights")).data.manifest_mixing == "weights"
+    assert TrainConfig().data.manifest_mixing == "union"
+
+
+@pytest.mark.parametrize("saved, resumed", [(None, "weights"), ("weights", "weights"), ("union", "union")])
+def test_a_resumed_run_keeps_the_mixing_it_was_started_with(tmp_path, saved, resumed):
+    """A flags.json without manifest_mixing predates the union (weights, the default then); one
+    written since holds what the run used. Rerunning the command without the flag keeps it."""
+    settings = to_flat_dict(TrainConfig())
+    settings["manifest_mixing"] = saved
+    if saved is None:
+        del settings["manifest_mixing"]
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    run.write_settings(settings)
+    command = ("--manifests=mc/manifest.json,kitti/manifest.json", f"--model_dir={run.path}")
+    assert from_flags(train_flags(*command)).data.manifest_mixing == resumed
+    other = "union" if resumed == "weights" else "weights"
+    assert from_flags(train_flags(*command, f"--manifest_mixing={other}")).data.manifest_mixing == other
+
+
+def test_the_flag_files_mix_as_before():
+    """cpu_synthetic_*: weighted 1:1 (their --manifest_weights); mc_kitti_*: the union (named)."""
+    for path in sorted(EXPERIMENTS.glob("*.flags")):
+        data = from_flags(train_flags(f"--flagfile={path}")).data
+        if "--manifest_weights=" in path.read_text(encoding="utf-8"):
+            assert data.manifest_mixing == "weights", path.name
+        elif len(data.manifests) > 1:
+            assert data.manifest_mixing == "union", path.name

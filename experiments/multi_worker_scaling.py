@@ -1,0 +1,105 @@
+"""Multi-worker training speed-up on one machine: two rmd-train workers on 127.0.0.1, each pinned to
+one core (taskset), against one worker on one core, at the same per-replica batch, alternating.
+
+Each run trains --steps steps of a synthetic stereo data set (random encoder, float32, no XLA);
+images/s is rmd-train's own rate over the steps after the first (the first traces the step
+function). The two-worker run's global batch is twice the one-worker batch, so the per-replica
+work is the same and the speed-up is the ratio of images per second.
+
+    python experiments/multi_worker_scaling.py --work=/tmp/scaling
+    python experiments/multi_worker_scaling.py --work=/tmp/scaling --rounds=1 --steps=6   # quick
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from absl import app, flags
+
+from rmd_tf.bench.device import cpu_line
+from rmd_tf.synthetic.dataset import write_stereo_dataset
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("work", "", "Folder for the data and the runs (created).")
+flags.DEFINE_integer("rounds", 2, "Alternations of (one worker, two workers).")
+flags.DEFINE_integer("steps", 12, "Training steps per run (the first is left out of the rate).")
+flags.DEFINE_integer("batch_per_replica", 2, "Pairs per replica (the one-worker batch; two workers train twice it).")
+flags.DEFINE_integer("height", 128, "Training height.")
+flags.DEFINE_integer("width", 256, "Training width.")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _command(manifest: Path, model_dir: Path, batch: int, strategy: str) -> list[str]:
+    return ["rmd-train", f"--manifests={manifest}", f"--model_dir={model_dir}", f"--height={FLAGS.height}",
+            f"--width={FLAGS.width}", f"--batch_size={batch}", f"--max_steps={FLAGS.steps}", "--encoder_weights=none",
+            "--precision=float32", "--checkpoint_every_steps=100000", "--bn_recalibration_batches=0",
+            "--summary_every_steps=100000", "--image_summary_every_steps=100000", f"--strategy={strategy}"]
+
+
+def _rate(stdout: str) -> float:
+    result = json.loads(stdout.strip().splitlines()[-1])
+    return result["steps_per_second"]
+
+
+def one_worker(manifest: Path, work: Path) -> float:
+    run = work / f"one_{time.time_ns()}"
+    done = subprocess.run(["taskset", "-c", "0", *_command(manifest, run, FLAGS.batch_per_replica, "default")],
+                          capture_output=True, text=True)
+    shutil.rmtree(run, ignore_errors=True)
+    if done.returncode:
+        sys.exit(f"one worker failed:\n{done.stderr[-3000:]}")
+    return _rate(done.stdout) * 2 * FLAGS.batch_per_replica  # two views per pair
+
+
+def two_workers(manifest: Path, work: Path) -> float:
+    run = work / f"two_{time.time_ns()}"
+    ports = [_free_port(), _free_port()]
+    processes = []
+    for index in range(2):
+        config = {"cluster": {"worker": [f"127.0.0.1:{p}" for p in ports]}, "task": {"type": "worker", "index": index}}
+        env = {**os.environ, "TF_CONFIG": json.dumps(config)}
+        command = ["taskset", "-c", str(index), *_command(manifest, run, 2 * FLAGS.batch_per_replica, "multi_worker")]
+        processes.append(subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    outputs = [p.communicate() for p in processes]
+    shutil.rmtree(run, ignore_errors=True)
+    if any(p.returncode for p in processes):
+        sys.exit(f"two workers failed:\n{outputs[0][1][-3000:]}\n{outputs[1][1][-3000:]}")
+    return _rate(outputs[0][0]) * 2 * 2 * FLAGS.batch_per_replica
+
+
+def main(argv) -> None:
+    del argv
+    if not FLAGS.work:
+        sys.exit("give --work=FOLDER")
+    work = Path(FLAGS.work)
+    manifest = work / "data" / "manifest.json"
+    if not manifest.is_file():
+        write_stereo_dataset(work / "data", "indoor", list(range(8)), FLAGS.height, FLAGS.width)
+    print(f"CPU: {cpu_line()}; {FLAGS.height}x{FLAGS.width}, {FLAGS.batch_per_replica} pair(s) per replica, "
+          f"{FLAGS.steps} steps per run", flush=True)
+    print("| round | 1 worker, 1 core (img/s) | 2 workers, 1 core each (img/s) | speed-up |")
+    print("| --- | --- | --- | --- |")
+    ones, twos = [], []
+    for round_ in range(FLAGS.rounds):
+        ones.append(one_worker(manifest, work))
+        twos.append(two_workers(manifest, work))
+        print(f"| {round_ + 1} | {ones[-1]:.2f} | {twos[-1]:.2f} | {twos[-1] / ones[-1]:.2f}x |", flush=True)
+    print(f"| median | {statistics.median(ones):.2f} | {statistics.median(twos):.2f} | "
+          f"{statistics.median(twos) / statistics.median(ones):.2f}x |")
+
+
+if __name__ == "__main__":
+    app.run(main)
