@@ -60,7 +60,7 @@ def _split(url: str) -> tuple[str, str]:
     scheme = _SCHEME.match(url).group(0)
     rest = url[len(scheme):]
     normal = posixpath.normpath(rest) if rest else ""
-    return scheme, "" if normal == "." else normal.lstrip("/") if not rest.startswith("/") else normal
+    return scheme, "" if normal == "." else normal
 
 
 class RemotePath:
