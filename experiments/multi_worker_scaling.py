@@ -7,7 +7,13 @@ function). The two-worker run's global batch is twice the one-worker batch, so t
 work is the same and the speed-up is the ratio of images per second.
 
     python experiments/multi_worker_scaling.py --work=/tmp/scaling
+    python experiments/multi_worker_scaling.py --work=/tmp/scaling512 --height=256 --width=512
     python experiments/multi_worker_scaling.py --work=/tmp/scaling --rounds=1 --steps=6   # quick
+    python experiments/multi_worker_scaling.py --all_reduce_only   # the gradients' all-reduce alone
+
+--all_reduce_only times what every step of a two-worker run has to move: one all-reduce of as
+many float32 values as the network has trainable weights (32.6 million, 130 MB), between two
+processes on 127.0.0.1 pinned to one core each, with nothing else computing.
 """
 
 from __future__ import annotations
@@ -34,6 +40,12 @@ flags.DEFINE_integer("steps", 12, "Training steps per run (the first is left out
 flags.DEFINE_integer("batch_per_replica", 2, "Pairs per replica (the one-worker batch; two workers train twice it).")
 flags.DEFINE_integer("height", 128, "Training height.")
 flags.DEFINE_integer("width", 256, "Training width.")
+flags.DEFINE_bool("all_reduce_only", False, "Time the gradients' all-reduce between two workers alone, no training.")
+flags.DEFINE_integer("repeats", 5, "--all_reduce_only: all-reduces timed (after one untimed).")
+flags.DEFINE_integer("values", 0, "--all_reduce_only: float32 values per all-reduce; 0: the network's trainable "
+                                  "weights at --height x --width.")
+
+_WORKER_VARIABLE = "RMD_SCALING_ALL_REDUCE_WORKER"
 
 
 def _free_port() -> int:
@@ -80,8 +92,60 @@ def two_workers(manifest: Path, work: Path) -> float:
     return _rate(outputs[0][0]) * 2 * 2 * FLAGS.batch_per_replica
 
 
+def all_reduce_worker() -> None:
+    """One of the two --all_reduce_only processes (TF_CONFIG set by the parent): prints one JSON line."""
+    import tensorflow as tf
+
+    strategy = tf.distribute.MultiWorkerMirroredStrategy()
+    values = tf.random.uniform([FLAGS.values])
+
+    def replica():
+        return tf.distribute.get_replica_context().all_reduce(tf.distribute.ReduceOp.SUM, values)
+
+    @tf.function
+    def all_reduce():
+        return strategy.experimental_local_results(strategy.run(replica))[0][0]
+
+    float(all_reduce())
+    seconds = []
+    for _ in range(FLAGS.repeats):
+        start = time.perf_counter()
+        float(all_reduce())
+        seconds.append(time.perf_counter() - start)
+    print(json.dumps({"seconds": seconds}), flush=True)
+
+
+def all_reduce_only() -> None:
+    if not FLAGS.values:
+        from rmd_tf.model import build_relative_depthnet
+
+        model = build_relative_depthnet((FLAGS.height, FLAGS.width), None)
+        FLAGS.values = sum(int(w.shape.num_elements()) for w in model.trainable_weights)
+    ports = [_free_port(), _free_port()]
+    processes = []
+    for index in range(2):
+        config = {"cluster": {"worker": [f"127.0.0.1:{p}" for p in ports]}, "task": {"type": "worker", "index": index}}
+        env = {**os.environ, "TF_CONFIG": json.dumps(config), _WORKER_VARIABLE: "1"}
+        command = ["taskset", "-c", str(index), sys.executable, __file__, f"--values={FLAGS.values}",
+                   f"--repeats={FLAGS.repeats}"]
+        processes.append(subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    outputs = [p.communicate() for p in processes]
+    if any(p.returncode for p in processes):
+        sys.exit(f"an all-reduce worker failed:\n{outputs[0][1][-3000:]}\n{outputs[1][1][-3000:]}")
+    seconds = json.loads(outputs[0][0].strip().splitlines()[-1])["seconds"]
+    print(f"CPU: {cpu_line()}; one all-reduce of {FLAGS.values:,} float32 values ({FLAGS.values * 4 / 1e6:.0f} MB) "
+          f"between two workers on 127.0.0.1, one core each: median {statistics.median(seconds):.2f} s "
+          f"(each: {', '.join(f'{s:.2f}' for s in seconds)})")
+
+
 def main(argv) -> None:
     del argv
+    if os.environ.get(_WORKER_VARIABLE):
+        all_reduce_worker()
+        return
+    if FLAGS.all_reduce_only:
+        all_reduce_only()
+        return
     if not FLAGS.work:
         sys.exit("give --work=FOLDER")
     work = Path(FLAGS.work)

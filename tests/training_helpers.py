@@ -9,7 +9,7 @@ from rmd_tf.data.manifest import read_manifest
 from rmd_tf.evaluation.metrics import evaluate_image
 from rmd_tf.image_io import read_rgb
 from rmd_tf.losses import LossConfig
-from rmd_tf.model.depth_net import HEAD_STDDEV
+from rmd_tf.model.depth_net import HEAD_STDDEV, synchronize_batch_norm
 from rmd_tf.model.fused_batch_norm import FusedBatchNormalization
 from rmd_tf.synthetic import ground_truth_depth
 from rmd_tf.train.config import TrainConfig
@@ -62,6 +62,23 @@ def small_depthnet() -> keras.Model:
         head = keras.initializers.RandomNormal(stddev=HEAD_STDDEV)
         depths.append(keras.layers.Conv2D(1, 3, padding="same", kernel_initializer=head, dtype="float32")(x))
     return keras.Model(images, depths)
+
+
+def small_net_and_sgd(strategy: tf.distribute.Strategy, loss_scaled: bool = False):
+    """`small_depthnet` (seed 1) and SGD(0.1) in `strategy`'s scope, batch norm synchronised when replicated.
+
+    SGD: the update is linear in the gradient (Adam's first step is ±lr wherever a gradient is
+    float noise, which would hide or fake a difference between strategies).
+    """
+    with strategy.scope():
+        keras.utils.set_random_seed(1)
+        model = small_depthnet()
+        if strategy.num_replicas_in_sync > 1:
+            synchronize_batch_norm(model)
+        optimizer = keras.optimizers.SGD(0.1)
+        if loss_scaled:
+            optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
+    return model, optimizer
 
 
 def manifest_batch(manifest_path) -> dict:

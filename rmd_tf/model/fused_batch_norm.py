@@ -13,6 +13,12 @@ update and results (population variance for the moving average, as Keras), so ch
 and saved models of either class load into the other. It falls back to Keras' own code for
 what the fused kernel cannot do: synchronized statistics across replicas, masks, renorm,
 inputs that are not 4-D with channels last.
+
+Synchronized statistics are Keras' formula (the global sum and sum of squares over the global
+count) with one all-reduce per layer where Keras makes three: the sum, the sum of squares and
+the count travel in one tensor, so the backward pass also has one all-reduce per layer instead
+of two. Across workers every all-reduce is a network round trip that the layer waits for, and
+the ResNet50 U-Net has 63 batch-norm layers (`experiments/multi_worker_scaling.py`).
 """
 
 from __future__ import annotations
@@ -37,6 +43,13 @@ class FusedBatchNormalization(keras.layers.BatchNormalization):
             and tf.as_dtype(inputs.dtype) in _FUSED_DTYPES
             and keras.backend.backend() == "tensorflow"
         )
+
+    def _moments(self, inputs, mask):
+        context = tf.distribute.get_replica_context()
+        if (not getattr(self, "synchronized", False) or mask is not None or context is None
+                or context.num_replicas_in_sync == 1):
+            return super()._moments(inputs, mask)
+        return synchronized_moments(inputs, self._reduction_axes, context)
 
     def call(self, inputs, training=None, mask=None):
         if not self._fusable(inputs, mask):
@@ -66,6 +79,32 @@ class FusedBatchNormalization(keras.layers.BatchNormalization):
                 epsilon=self.epsilon, exponential_avg_factor=1.0, data_format="NHWC", is_training=False,
             )[0]
         return tf.cast(outputs, self.compute_dtype)
+
+
+def synchronized_moments(inputs: tf.Tensor, axes, context: tf.distribute.ReplicaContext):
+    """The mean and (population) variance over `axes` of the global batch, in one all-reduce.
+
+    Keras' formula and order of operations (E[x^2] - E[x]^2 from the summed sums, the count
+    summed as well), so the statistics equal Keras' synchronized ones bit for bit.
+    """
+    axes = list(axes)
+    inputs = tf.cast(inputs, tf.float32)  # Keras' layer has cast already; statistics in float32 as Keras
+    local_sum = tf.reduce_sum(inputs, axis=axes, keepdims=True)
+    local_squared_sum = tf.reduce_sum(tf.square(inputs), axis=axes, keepdims=True)
+    shape = tf.shape(inputs)
+    local_count = tf.cast(tf.reduce_prod(tf.gather(shape, axes)), inputs.dtype)
+    channels = tf.shape(local_sum)
+    packed = tf.concat([tf.reshape(local_sum, [-1]), tf.reshape(local_squared_sum, [-1]),
+                        tf.reshape(local_count, [1])], axis=0)
+    packed = context.all_reduce(tf.distribute.ReduceOp.SUM, packed)
+    size = tf.size(local_sum)
+    y_sum = tf.reshape(packed[:size], channels)
+    y_squared_sum = tf.reshape(packed[size:2 * size], channels)
+    count_sum = packed[2 * size]
+    mean = tf.math.divide_no_nan(y_sum, count_sum)
+    y_squared_mean = tf.math.divide_no_nan(y_squared_sum, count_sum)
+    variance = tf.maximum(y_squared_mean - tf.square(mean), 0.0)
+    return tf.squeeze(mean, axes), tf.squeeze(variance, axes)
 
 
 def with_fused_batch_norm(model: keras.Model) -> keras.Model:

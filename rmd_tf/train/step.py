@@ -115,6 +115,27 @@ def batch_is_valid(batch: dict) -> tf.Tensor:
     return tf.reduce_all(tf.stack(checks))
 
 
+def summed(strategy: tf.distribute.Strategy, per_replica: list) -> list[tf.Tensor]:
+    """The sums over all replicas of a list of per-replica tensors, in as few all-reduces as possible.
+
+    One `batch_reduce_to` packs the whole list (concatenated, reduced, split again) where a
+    `strategy.reduce` per tensor would launch one all-reduce each: ResNet50 and the decoder
+    have about 320 gradient tensors, and across workers every all-reduce is a network round
+    trip. The sums are the same element for element; each result is the tensor on this
+    worker's first device. A pack holds one dtype (it is concatenated), so there is one
+    all-reduce per dtype in the list.
+    """
+    dtypes = [strategy.experimental_local_results(value)[0].dtype for value in per_replica]
+    results: list = [None] * len(per_replica)
+    for dtype in dict.fromkeys(dtypes):
+        positions = [i for i, d in enumerate(dtypes) if d == dtype]
+        pairs = [(per_replica[i], per_replica[i]) for i in positions]
+        reduced = strategy.extended.batch_reduce_to(tf.distribute.ReduceOp.SUM, pairs)
+        for i, value in zip(positions, reduced):
+            results[i] = strategy.experimental_local_results(value)[0]
+    return results
+
+
 def _all_finite(tensors) -> tf.Tensor:
     checks = [tf.reduce_all(tf.math.is_finite(t)) for t in tensors if t is not None]
     return tf.reduce_all(tf.stack(checks))
@@ -221,11 +242,11 @@ class TrainStep:
         # values so that a non-finite step can put them back.
         saved_state = [tf.identity(v.value) for v in model.non_trainable_variables]
         loss, gradients, logs, valid = strategy.run(self._gradients, args=(batch,))
-        total = lambda value: strategy.reduce(tf.distribute.ReduceOp.SUM, value, axis=None)  # noqa: E731
-        valid = total(valid) >= strategy.num_replicas_in_sync  # every replica's part is valid
-        loss = total(loss)
-        gradients = [total(g) for g in gradients]
-        logs = {name: total(value) for name, value in logs.items()}
+        names = list(logs)
+        valid, loss, *reduced = summed(strategy, [valid, loss, *(logs[name] for name in names), *gradients])
+        valid = valid >= strategy.num_replicas_in_sync  # every replica's part is valid
+        logs = dict(zip(names, reduced[:len(names)]))
+        gradients = reduced[len(names):]
         variables = model.trainable_variables
         loss_scaled = isinstance(optimizer, keras.optimizers.LossScaleOptimizer)
         finite_loss = tf.logical_and(tf.math.is_finite(loss), valid)

@@ -21,11 +21,10 @@ import tensorflow as tf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/, for training_helpers
 
-from rmd_tf.model import synchronize_batch_norm  # noqa: E402
 from rmd_tf.train.components import split_cpu  # noqa: E402
 from rmd_tf.train.step import TrainStep  # noqa: E402
 from test_train_step import B, make_batch  # noqa: E402  (the same batch as the single-device step test)
-from training_helpers import small_depthnet  # noqa: E402
+from training_helpers import small_net_and_sgd  # noqa: E402
 
 PRECISION = sys.argv[1] if len(sys.argv) > 1 else "float32"
 split_cpu(2)
@@ -33,16 +32,7 @@ keras.mixed_precision.set_global_policy(PRECISION)
 
 
 def one_step(strategy):
-    with strategy.scope():
-        keras.utils.set_random_seed(1)
-        model = small_depthnet()
-        if strategy.num_replicas_in_sync > 1:
-            synchronize_batch_norm(model)
-        # SGD: the update is linear in the gradient (Adam's first step is ±lr wherever
-        # a gradient is float noise, which would hide or fake a difference).
-        optimizer = keras.optimizers.SGD(0.1)
-        if PRECISION == "mixed_float16":
-            optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
+    model, optimizer = small_net_and_sgd(strategy, loss_scaled=PRECISION == "mixed_float16")
     before = [w.numpy() for w in model.trainable_weights]
     step = TrainStep(model, optimizer, global_batch_size=B, strategy=strategy)
     dataset = tf.data.Dataset.from_tensors(make_batch(np.random.default_rng(0)))
