@@ -91,8 +91,7 @@ def synchronized_moments(inputs: tf.Tensor, axes, context: tf.distribute.Replica
     inputs = tf.cast(inputs, tf.float32)  # Keras' layer has cast already; statistics in float32 as Keras
     local_sum = tf.reduce_sum(inputs, axis=axes, keepdims=True)
     local_squared_sum = tf.reduce_sum(tf.square(inputs), axis=axes, keepdims=True)
-    shape = tf.shape(inputs)
-    local_count = tf.cast(tf.reduce_prod(tf.gather(shape, axes)), inputs.dtype)
+    local_count = tf.cast(tf.reduce_prod(tf.gather(tf.shape(inputs), axes)), tf.float32)
     channels = tf.shape(local_sum)
     packed = tf.concat([tf.reshape(local_sum, [-1]), tf.reshape(local_squared_sum, [-1]),
                         tf.reshape(local_count, [1])], axis=0)

@@ -119,8 +119,8 @@ def summed(strategy: tf.distribute.Strategy, per_replica: list) -> list[tf.Tenso
     """The sums over all replicas of a list of per-replica tensors, in as few all-reduces as possible.
 
     One `batch_reduce_to` packs the whole list (concatenated, reduced, split again) where a
-    `strategy.reduce` per tensor would launch one all-reduce each: ResNet50 and the decoder
-    have about 320 gradient tensors, and across workers every all-reduce is a network round
+    `strategy.reduce` per tensor would launch one all-reduce each: the ResNet50 U-Net has 250
+    trainable weight tensors, and across workers every all-reduce is a network round
     trip. The sums are the same element for element; each result is the tensor on this
     worker's first device. A pack holds one dtype (it is concatenated), so there is one
     all-reduce per dtype in the list.
