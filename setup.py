@@ -39,9 +39,13 @@ setup(
         "cpu": ["tensorflow-cpu" + TENSORFLOW],
         "gpu": ["tensorflow[and-cuda]" + TENSORFLOW],
         # rmd-export --format=onnx; tf2onnx 1.16 pins protobuf 3.20, older than TensorFlow 2.21 needs.
+        # rmd-export --format=onnx, and rmd-predict on .onnx models (onnxruntime).
         "onnx": ["tf2onnx>=1.17", "onnxruntime>=1.23"],
-        # The ONNX export's tests run by default, so the test extra brings the onnx extra's packages.
-        "test": ["pytest>=8", "pytest-xdist>=3", "hypothesis>=6", "tf2onnx>=1.17", "onnxruntime>=1.23"],
+        # rmd-predict on .tflite models: LiteRT, TensorFlow Lite's runtime apart from TensorFlow.
+        "litert": ["ai-edge-litert>=2.1"],
+        # The export and predictor tests run by default, so the test extra brings both runtimes.
+        "test": ["pytest>=8", "pytest-xdist>=3", "hypothesis>=6", "tf2onnx>=1.17", "onnxruntime>=1.23",
+                 "ai-edge-litert>=2.1"],
     },
     entry_points={
         "console_scripts": [

@@ -166,7 +166,7 @@ def test_the_repository_follows_the_dependency_rule():
      "rmd_tf/data/rel.py:1: rmd_tf.data.rel (data) imports rmd_tf.train"),
     ("rmd_tf/devkits/x.py", "import numpy as np\nimport preprocess.kitti\n",
      "rmd_tf/devkits/x.py:2: rmd_tf.devkits.x imports preprocess.kitti (rmd_tf never imports preprocess)"),
-    ("rmd_tf/predict.py", "if True:\n    from preprocess import frames\n", "rmd_tf/predict.py:2: "),
+    ("rmd_tf/predict/main.py", "if True:\n    from preprocess import frames\n", "rmd_tf/predict/main.py:2: "),
     ("rmd_tf/evaluation/y.py", "from experiments import ablation\n", "rmd_tf never imports experiments"),
     ("preprocess/y.py", "from rmd_tf.losses import total_loss\n",
      "preprocess/y.py:1: preprocess imports rmd_tf.losses (preprocess may import"),

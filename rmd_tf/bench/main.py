@@ -19,10 +19,10 @@ Parts (--parts):
                or on your own manifests (--pipeline_manifests)
 
 Only when --parts names them (minutes each):
-    predict_cli  wall seconds of the real `rmd-predict` on one 640x480 image (a SavedModel of
-               random weights exported at each size), of `python -c "import tensorflow"` and of
-               `rmd-predict --help`, alternated over --warmup + --repeats rounds; medians
-               (`rmd_tf.bench.latency`)
+    predict_cli  wall seconds of the real `rmd-predict` on one 741x500 image (a SavedModel, an
+               ONNX and a TFLite file of random weights exported at each size), of
+               `python -c "import tensorflow"` and of `rmd-predict --help`, alternated over
+               --warmup + --repeats rounds; medians (`rmd_tf.bench.latency`)
     preprocess_kitti  rmd-kitti on a synthetic KITTI raw tree, per --preprocess_workers value
     preprocess_mc     rmd-mannequin (COLMAP) on synthetic clips in the released txt format
                wall s, units/s, images/s, the speed-up over 1 worker and the projected time of

@@ -22,7 +22,8 @@ CONVENTIONS = {
                "of its second; each call until its loss is on the host; overhead = first - second; with train "
                "also asked for, the train job's own first two steps",
     "predict_cli": "wall seconds of whole commands (start to exit), medians over --repeats rounds after "
-                   "--warmup rounds, each round running import tensorflow, rmd-predict, rmd-predict --help",
+                   "--warmup rounds, each round running import tensorflow, rmd-predict with the SavedModel, "
+                   "with the .onnx and with the .tflite file (no TensorFlow), rmd-predict --help",
 }
 
 
@@ -40,7 +41,9 @@ def progress_line(record: dict) -> str:
                 f"{_number(record['second_step_seconds'])} s, model build {_number(record['model_build_seconds'])} s"
                 f"{memory}")
     if record["part"] == "predict_cli":
-        return (f"rmd-predict {_number(record['predict_seconds'])} s, import tensorflow "
+        exports = "".join(f", {kind} {_number(record[f'predict_{kind}_seconds'])} s" for kind in ("onnx", "tflite")
+                          if record.get(f"predict_{kind}_seconds") is not None)
+        return (f"rmd-predict SavedModel {_number(record['predict_seconds'])} s{exports}, import tensorflow "
                 f"{_number(record['import_tensorflow_seconds'])} s, --help {_number(record['help_seconds'])} s "
                 f"(medians of {record['repeats']})")
     return (f"{what} {_number(record['rate'])} {record['unit']} ({_number(record['rate_low'])}-"
@@ -146,14 +149,16 @@ def predict_cli_row(record: dict) -> list[str]:
     """The cells of one predict_cli record in `predict_cli_table`'s columns: medians (slowest-fastest run)."""
     cells = [record["size"]]
     if record["status"] != "ok":
-        return cells + [f"{record['status']}: {record['note']}"] + [""] * 3
+        return cells + [f"{record['status']}: {record['note']}"] + [""] * 5
     runs = record["seconds_all"]
 
     def spread(name: str) -> str:
+        if record.get(f"{name}_seconds") is None:
+            return "not run: " + record.get("left_out", {}).get(name, "no such variant in this record")
         return f"{_number(record[f'{name}_seconds'])} ({_number(min(runs[name]))}-{_number(max(runs[name]))})"
 
     return cells + [spread("import_tensorflow"), spread("predict"), _number(record["predict_over_import_seconds"]),
-                    spread("help")]
+                    spread("predict_onnx"), spread("predict_tflite"), spread("help")]
 
 
 def _markdown(header: list[str], rows: list[list[str]]) -> str:
@@ -175,8 +180,8 @@ def startup_table(records: list[dict]) -> str:
 
 def predict_cli_table(records: list[dict]) -> str:
     """predict_cli records as a Markdown table of wall seconds (model size: the SavedModel's)."""
-    header = ["model size", 'python -c "import tensorflow" s', "rmd-predict s (one 640x480 image)",
-              "rmd-predict - import s", "rmd-predict --help s"]
+    header = ["model size", 'python -c "import tensorflow" s', "rmd-predict SavedModel s (one 741x500 image)",
+              "SavedModel - import s", "rmd-predict .onnx s", "rmd-predict .tflite s", "rmd-predict --help s"]
     return _markdown(header, [predict_cli_row(r) for r in records])
 
 

@@ -32,8 +32,10 @@ import hashlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 from absl import flags, logging
 
 from rmd_tf.cli import Stopped, run_app, stop_signals
@@ -61,7 +63,8 @@ PROGRESS_EVERY_S = 10.0
 
 
 def define_flags() -> None:
-    flags.DEFINE_string("model", None, "SavedModel folder (rmd-export) or training run folder.")
+    flags.DEFINE_string("model", None, "SavedModel folder (rmd-export) or training run folder; or an ONNX or "
+                        "TFLite export folder, or its .onnx / .tflite file (run without TensorFlow).")
     flags.DEFINE_string("checkpoint", "", "With a run folder: a checkpoint prefix "
                         "(default: the run's newest model: its serving/ copy, with batch-norm statistics "
                         "recomputed, when that is as new as the latest checkpoint, else the latest checkpoint).")
@@ -154,13 +157,29 @@ def open_benchmark(key: str, data_dir: Path | None) -> Benchmark:
     return benchmark
 
 
+def open_predictor() -> Callable[[np.ndarray], np.ndarray]:
+    """`predict` (uint8 images [B, H, W, 3] -> relative depth [B, H, W]) of --model: an ONNX or TFLite
+    export through `rmd_tf.export.runtime` (no TensorFlow), else the SavedModel's `serve_uint8`."""
+    from rmd_tf.predict import check_predictor, load_predictor
+    from rmd_tf.predict.models import ExportDepth, model_kind
+
+    if model_kind(FLAGS.model) != "tensorflow":
+        if FLAGS.checkpoint:
+            raise InputError(f"--checkpoint={FLAGS.checkpoint}: only with a run folder, not an ONNX or TFLite export")
+        model = ExportDepth(FLAGS.model)
+        return lambda images: model.predict(images)[0]
+    module = load_predictor(FLAGS.model, FLAGS.checkpoint or None)
+    check_predictor(module)
+    return serving_predictor(module)
+
+
 def model_fingerprint(model: Path, checkpoint: str) -> str:
     """SHA-256 over the files that fix a model's weights and graph: saved_model.pb, fingerprint.pb,
     flags.json and every checkpoint index (each holds its tensors' checksums) under the folder, plus
     --checkpoint and its index. A new checkpoint in a run folder changes it, which is deliberate."""
     digest = hashlib.sha256(f"checkpoint={checkpoint}\n".encode())
-    files = [model / name for name in ("saved_model.pb", "fingerprint.pb", "flags.json")]
-    files += sorted(model.rglob("*.index")) if model.is_dir() else []
+    files = [model / name for name in ("saved_model.pb", "fingerprint.pb", "flags.json", "model.onnx", "model.tflite")]
+    files += sorted(model.rglob("*.index")) if model.is_dir() else [model]  # a bare .onnx / .tflite file
     files += [as_path(f"{checkpoint}.index")] if checkpoint else []
     for path in files:
         if path.is_file():
@@ -306,11 +325,7 @@ def main(argv) -> int:
     folders = dict(zip(keys, data_dirs(keys, FLAGS.data_dir)))
     benchmarks, failed = open_benchmarks(keys, list(folders.values()))
     model_sha256 = model_fingerprint(as_path(FLAGS.model), FLAGS.checkpoint)
-    from rmd_tf.predict import check_predictor, load_predictor
-
-    module = load_predictor(FLAGS.model, FLAGS.checkpoint or None)
-    check_predictor(module)
-    predict = serving_predictor(module)
+    predict = open_predictor()
     output_dir.mkdir(parents=True, exist_ok=True)
     labels = (FLAGS.method_name, FLAGS.supervision, FLAGS.training_set or training_set_label(as_path(FLAGS.model)))
     header = f"Model: `{FLAGS.model}`; evaluated {time.strftime('%Y-%m-%d %H:%M')}."

@@ -20,13 +20,17 @@ For an image of any size H x W, the SavedModel's `serving_default` is, outside t
 An export is a folder holding the model file and `rmd_tf_export.json`, which states the above.
 The TFLite file uses builtin operators only (no TF Select), so the plain TFLite runtime runs it.
 ONNX needs the optional packages tf2onnx and onnxruntime (`pip install ".[onnx]"`).
+`export_fixed_size` converts in a child process, from a SavedModel of the network
+(`rmd_tf.export.conversion`): `rmd-export` then peaks at 2.4 GiB at 256 x 512, against 5.1 GiB
+(TFLite) and 10.0 GiB (ONNX) for `tflite_bytes` and `onnx_bytes`, which convert a tf.function
+in this process.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
-from collections.abc import Callable
 from pathlib import Path
 
 import keras
@@ -34,16 +38,15 @@ import numpy as np
 import tensorflow as tf
 from tensorflow.python.framework.convert_to_constants import convert_variables_to_constants_v2
 
-from rmd_tf.errors import FormatError, InputError
+from rmd_tf.errors import InputError
+from rmd_tf.export.conversion import ONNX_OPSET, convert_in_child, save_network
+from rmd_tf.export.runtime import INPUT_NAME, MODEL_FILES, OUTPUT_NAME, FixedSizeDepth
 from rmd_tf.export.saved_model import METADATA_FILE
-from rmd_tf.geometry import check_shape
 from rmd_tf.model import check_input_size
-from rmd_tf.model.scale import RELATIVE_DEPTH_LIMIT, scale_transform
+from rmd_tf.model.scale import RELATIVE_DEPTH_LIMIT
 
-MODEL_FILES = {"tflite": "model.tflite", "onnx": "model.onnx"}
-INPUT_NAME = "image"
-OUTPUT_NAME = "log_relative_depth"
-ONNX_OPSET = 17
+__all__ = ["FixedSizeDepth", "MODEL_FILES", "describe", "export_fixed_size", "fixed_size_function", "onnx_bytes",
+           "tflite_bytes"]
 # Largest |ΔD_rel| allowed between a converted file and the Keras model on a probe image (a
 # relative-depth error of 0.1 %); the float32 conversions measure ~3e-7. Guards against a converter
 # that silently drops the weights, as TFLite's does for unfrozen Keras 3 variables (NaN output).
@@ -79,20 +82,23 @@ def fixed_size_function(model: keras.Model, height: int, width: int) -> tf.types
 
 
 def tflite_bytes(function: tf.types.experimental.PolymorphicFunction) -> bytes:
-    """The float32 TFLite flatbuffer of `fixed_size_function`'s result, builtin operators only."""
+    """The float32 TFLite flatbuffer of `fixed_size_function`'s result, builtin operators only,
+    converted in this process (rmd-export peaked at 5.1 GiB this way at 256 x 512)."""
     converter = tf.lite.TFLiteConverter.from_concrete_functions([function.get_concrete_function()], tf.Module())
     return converter.convert()
 
 
 def onnx_bytes(function: tf.types.experimental.PolymorphicFunction) -> bytes:
-    """The ONNX model (opset `ONNX_OPSET`) of `fixed_size_function`'s result, through tf2onnx."""
+    """The ONNX model (opset `ONNX_OPSET`) of `fixed_size_function`'s result, through tf2onnx,
+    converted in this process (rmd-export peaked at 10.0 GiB this way at 256 x 512)."""
     import tf2onnx  # noqa: PLC0415  (optional: the "onnx" extra)
 
     proto, _ = tf2onnx.convert.from_function(function, input_signature=function.input_signature, opset=ONNX_OPSET)
     return proto.SerializeToString()
 
 
-_CONVERTERS = {"tflite": tflite_bytes, "onnx": onnx_bytes}
+#: What `export_fixed_size` converts with: `save_network`'s SavedModel folder -> the file's bytes.
+_CONVERTERS = {name: functools.partial(convert_in_child, model_format=name) for name in ("tflite", "onnx")}
 
 
 def export_fixed_size(
@@ -105,24 +111,36 @@ def export_fixed_size(
 ) -> Path:
     """Writes folder `path` with the `model_format` ("tflite" or "onnx") file and its metadata JSON.
 
-    The file is run once on a probe image and checked against the Keras model before anything is
-    kept. As the SavedModel export, it goes to a temporary folder renamed into place.
+    The network is written as a SavedModel beside `path` (removed after) and converted from it in
+    a child process (`rmd_tf.export.conversion`), so that this process holds only the Keras model
+    meanwhile. The file is run once on a probe image and checked against the Keras model before
+    anything is kept. As the SavedModel export, it goes to a temporary folder renamed into place.
 
     Raises:
         InputError: when `path` exists already or `model_format` is unknown.
-        RuntimeError: when the converted file does not compute what the Keras model does.
+        RuntimeError: when the conversion fails in its process, or the converted file does not
+            compute what the Keras model does.
     """
     path = Path(path)
     if model_format not in _CONVERTERS:
         raise InputError(f"model_format must be one of {sorted(_CONVERTERS)}, got {model_format!r}")
     if path.exists():
         raise InputError(f"export folder {path} exists already; choose a new one or remove it")
-    temporary = path.with_name(f".{path.name}.partial")
-    if temporary.exists():
-        tf.io.gfile.rmtree(str(temporary))
+    check_input_size(height, width)
+    temporary, network = path.with_name(f".{path.name}.partial"), path.with_name(f".{path.name}.network")
+    for stale in (temporary, network):
+        if stale.exists():
+            tf.io.gfile.rmtree(str(stale))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        save_network(model, network, height, width)
+        converted = _CONVERTERS[model_format](network)
+    finally:
+        if network.exists():
+            tf.io.gfile.rmtree(str(network))
     temporary.mkdir(parents=True)
-    function = fixed_size_function(model, height, width)
-    (temporary / MODEL_FILES[model_format]).write_bytes(_CONVERTERS[model_format](function))
+    (temporary / MODEL_FILES[model_format]).write_bytes(converted)
+    del converted  # 130 MB that the check need not hold
     info = {**describe(model_format, height, width), **(metadata or {})}
     (temporary / METADATA_FILE).write_text(json.dumps(info, indent=1), encoding="utf-8")
     try:
@@ -162,56 +180,3 @@ def _check_conversion(exported: FixedSizeDepth, model: keras.Model) -> None:
             f"the {exported.format} conversion changed the network's output (max |ΔD_rel| = {difference:.3g}, "
             f"over {CONVERSION_TOLERANCE:g}); nothing was written"
         )
-
-
-class FixedSizeDepth:
-    """A TFLite or ONNX export run on images of any size, as the SavedModel's signatures do."""
-
-    def __init__(self, path: str | os.PathLike):
-        """Loads the export folder `path` (written by `export_fixed_size`).
-
-        Raises:
-            FormatError: naming the folder when it is not a TFLite or ONNX export.
-        """
-        path = Path(path)
-        try:
-            info = json.loads((path / METADATA_FILE).read_text(encoding="utf-8"))
-            self.format, self.height, self.width = info["format"], int(info["height"]), int(info["width"])
-            runner = _RUNNERS[self.format]
-        except (OSError, ValueError, KeyError, TypeError) as error:
-            raise FormatError(f"{path}: not a TFLite or ONNX export of rmd_tf ({METADATA_FILE}: {error})") from error
-        self._run = runner(path / MODEL_FILES[self.format])
-
-    def run_at_trained_size(self, image: np.ndarray) -> np.ndarray:
-        """The file itself: D_rel [1, height, width, 1] of `image` [1, height, width, 3] float32."""
-        return self._run(np.asarray(image, np.float32))
-
-    def log_relative_depth(self, images) -> tf.Tensor:
-        """D_rel [B, H, W, 1] of `images` [B, H, W, 3] (float, RGB in [0, 1], any size)."""
-        images = check_shape("images", images, 4, (3,))
-        resized = tf.image.resize(images, [self.height, self.width], antialias=True).numpy()
-        log_relative = np.concatenate([self.run_at_trained_size(resized[i : i + 1]) for i in range(len(resized))])
-        return tf.image.resize(log_relative, tf.shape(images)[1:3])
-
-    def relative_depth(self, images) -> tf.Tensor:
-        """exp(D_rel) [B, H, W, 1]: the SavedModel's `serving_default`."""
-        return scale_transform(self.log_relative_depth(images), enabled=False)
-
-    def depth(self, images, median_depth) -> tf.Tensor:
-        """μ · exp(D_rel) [B, H, W, 1] for μ = `median_depth` [B]: `with_median_depth`'s `depth`."""
-        return scale_transform(self.log_relative_depth(images), median_depth)
-
-
-def _tflite_runner(path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    signature = tf.lite.Interpreter(model_path=str(path)).get_signature_runner()
-    return lambda image: signature(**{INPUT_NAME: image})[OUTPUT_NAME]
-
-
-def _onnx_runner(path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    import onnxruntime  # noqa: PLC0415  (optional: the "onnx" extra)
-
-    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    return lambda image: session.run([OUTPUT_NAME], {INPUT_NAME: image})[0]
-
-
-_RUNNERS = {"tflite": _tflite_runner, "onnx": _onnx_runner}

@@ -28,8 +28,9 @@ from rmd_tf.train.step import TrainStep
 GPU_CHECK = Path(__file__).resolve().parents[2] / "experiments" / "gpu_check.sh"
 STARTUP_FIELDS = {"model_build_seconds", "step_build_seconds", "trace_seconds", "first_step_seconds",
                   "second_step_seconds", "first_step_overhead_seconds", "retraced", "pairs"}
-PREDICT_FIELDS = {"import_tensorflow_seconds", "predict_seconds", "help_seconds", "predict_over_import_seconds",
-                  "seconds_all", "image", "commands", "repeats", "exporter_off_gpu"}
+PREDICT_FIELDS = {"import_tensorflow_seconds", "predict_seconds", "predict_onnx_seconds", "predict_tflite_seconds",
+                  "help_seconds", "predict_over_import_seconds", "seconds_all", "left_out", "image", "commands",
+                  "repeats", "exporter_off_gpu"}
 
 
 def parsed(*argv):
@@ -212,19 +213,22 @@ def test_a_train_job_gives_the_startup_record_from_its_own_fresh_process(tmp_pat
 
 
 # ---------------------------------------------------------------- predict_cli
-@pytest.mark.slow  # exports a SavedModel and starts two TensorFlow processes: about 85 s on 2 cores
+@pytest.mark.slow  # exports three models and starts two TensorFlow processes: about 3 minutes on 2 cores
 def test_predict_cli_times_the_real_rmd_predict_against_import_tensorflow(tmp_path, capsys):
-    # In this process (--isolate=false): two TensorFlow processes started, the floor and rmd-predict.
+    # In this process (--isolate=false): two TensorFlow processes started, the floor and rmd-predict
+    # with the SavedModel, and two without TensorFlow (.onnx, .tflite).
     output = tmp_path / "bench.json"
     argv = ["--parts=predict_cli", "--sizes=64x64", "--warmup=0", "--repeats=1", "--isolate=false"]
     assert bench.main(["rmd-bench"], parsed(*argv, f"--output={output}")) == 0
     (record,) = json.loads(output.read_text())["records"]
     assert PREDICT_FIELDS <= set(record) and record["status"] == "ok" and record["size"] == "64x64"
-    assert record["image"].startswith("480x640") and record["repeats"] == 1
+    assert record["image"].startswith("500x741") and record["repeats"] == 1 and record["left_out"] == {}
     assert {name: len(runs) for name, runs in record["seconds_all"].items()} == {
-        "import_tensorflow": 1, "predict": 1, "help": 1}
-    # rmd-predict imports TensorFlow; its --help does not.
+        "import_tensorflow": 1, "predict": 1, "predict_onnx": 1, "predict_tflite": 1, "help": 1}
+    # rmd-predict imports TensorFlow for a SavedModel; its --help and the exports' commands do not.
     assert record["help_seconds"] < record["import_tensorflow_seconds"] < record["predict_seconds"]
+    assert max(record["predict_onnx_seconds"], record["predict_tflite_seconds"]) < record["import_tensorflow_seconds"]
+    assert record["commands"]["predict_onnx"].endswith("--output_dir=<tmp>/depth_0/predict_onnx")
     assert record["predict_over_import_seconds"] == pytest.approx(
         record["predict_seconds"] - record["import_tensorflow_seconds"])
     assert record["commands"]["predict"].startswith("python -m rmd_tf.predict --model=<tmp>/model")

@@ -1,13 +1,14 @@
 """rmd-export's TFLite and ONNX files, run on the Middlebury image, against the SavedModel.
 
 The default tests use a small network made of Relative DepthNet's own kinds of layer: converting
-the full ResNet50 takes ~50 s (TFLite) and ~70 s (ONNX) on two shared cores, which the default
+the full ResNet50 takes ~30 s (TFLite) and ~40 s (ONNX) on two shared cores, which the default
 suite cannot spend; the slow test runs `rmd-export` on the full network for both formats.
 """
 
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import keras
 import numpy as np
@@ -118,6 +119,15 @@ def test_a_conversion_that_changes_the_network_is_refused(network, tmp_path, mon
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_conversion_that_fails_in_its_process_is_reported_and_leaves_nothing(network, tmp_path, monkeypatch):
+    """The child's error reaches the caller with its output, and the SavedModel written beside the
+    export for it is removed."""
+    monkeypatch.setattr(deploy, "save_network", lambda model, path, height, width: Path(path).mkdir())
+    with pytest.raises(RuntimeError, match=r"the tflite conversion failed \(exit status 1\):(.|\n)*SavedModel"):
+        export_fixed_size(network, tmp_path / "export", HEIGHT, WIDTH, "tflite")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_bad_formats_are_refused(tmp_path, serving):
     result = cli("rmd_tf.export.main", f"--model_dir={tmp_path}", f"--output_dir={tmp_path / 'out'}", "--format=coreml")
     assert result.returncode == 2 and "error: flag --format=coreml: value should be one of" in result.stderr
@@ -139,7 +149,7 @@ def test_onnx_without_its_packages_is_refused_first(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.slow  # 4 minutes on 2 cores, the full ResNet50 converted twice; docs/structure.md's Tests section lists it
+@pytest.mark.slow  # 1.5 minutes on 2 cores, the full ResNet50 converted twice; docs/structure.md's Tests section lists it
 @pytest.mark.parametrize("model_format", FORMATS)
 def test_rmd_export_writes_the_trained_network(model_format, run_dir, exported, tmp_path, motorcycle):
     folder = tmp_path / "export"

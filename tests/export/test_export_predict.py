@@ -149,7 +149,8 @@ def test_predict_on_a_folder_with_a_corrupt_file(exported, tmp_path, rng):
     depth = np.load(out / "a.png.npy")
     assert depth.shape == (48, 80) and depth.dtype == np.float32 and np.all(depth > 0)
     assert not np.array_equal(depth, np.load(out / "a.jpg.npy"))  # two images, two outputs
-    assert cv2.imread(str(out / "a.png.png")).shape == (48, 160, 3)  # input | depth
+    picture = cv2.imread(str(out / "a.png.png"))  # input | depth | colour bar (--visualization=bar)
+    assert picture.shape[0] == 48 and picture.shape[1] > 160
     # The other depth formats, read back as rmd-evaluate's folder benchmark reads them.
     np.testing.assert_array_equal(read_depth_file(out / "a.png.pfm", 1000.0), depth)
     np.testing.assert_allclose(read_depth_file(out / "a.png.depth.png", 1000.0), depth, atol=0.5e-3)

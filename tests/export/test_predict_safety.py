@@ -145,18 +145,17 @@ def test_a_bad_sparse_depth_file_is_refused_before_the_model_loads(photos, tmp_p
     assert not (tmp_path / "out").exists()
 
 
-# rmd-predict with a model that answers depth 1 everywhere (TensorFlow, but no model to load).
+# rmd-predict with a model that answers depth 1 everywhere (no model to load, no TensorFlow).
 STAND_IN_PREDICT = """
 import sys
-import rmd_tf.predict as predict
+import numpy as np
+import rmd_tf.predict.main as predict
 
 class StandIn:
-    def serve_float(self, images):
-        import tensorflow as tf
-        return {"relative_depth": tf.ones_like(images[..., :1])}
-    serve_uint8 = with_median_depth = with_sparse_depth = serve_float
+    def predict(self, images, median_depth=None, sparse_depth=None):
+        return np.ones(images.shape[:3], np.float32), median_depth
 
-predict.load_predictor = lambda path, checkpoint=None: StandIn()
+predict.open_depth_model = lambda path, checkpoint=None: StandIn()
 sys.argv = ["rmd-predict", *sys.argv[1:]]
 predict.run()
 """

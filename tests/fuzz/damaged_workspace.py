@@ -3,6 +3,7 @@ to one file of it (tests/fuzz/test_damaged_files.py).
 
     <root>/run/        a training run: flags.json, checkpoints/ (a Relative DepthNet at 64 x 64)
     <root>/export/     an rmd-export SavedModel (the serving wrapper around a one-layer network)
+    <root>/onnx/, <root>/tflite/   the same network exported as ONNX and TFLite (rmd-export --format)
     <root>/photos/     a.png, b.jpg;  <root>/sparse/a.npy  sparse depth for a.png
     <root>/data/       a synthetic stereo manifest and its images
     <root>/bench/      one data folder per benchmark: folder, nyu, make3d, tum, kitti_eigen
@@ -73,7 +74,8 @@ def write_image(path: Path, rgb: np.ndarray) -> None:
 
 
 def write_models(root: Path) -> None:
-    """run/ (Relative DepthNet at 64 x 64, one checkpoint) and export/ (a served one-layer network)."""
+    """run/ (Relative DepthNet at 64 x 64, one checkpoint), export/ (a served one-layer network) and
+    onnx/, tflite/ (the same network as rmd-export's ONNX and TFLite exports)."""
     import keras
     import tensorflow as tf
 
@@ -93,6 +95,10 @@ def write_models(root: Path) -> None:
     log_depth = keras.layers.Conv2D(1, 3, padding="same", name="log_depth")(images)
     network = keras.Model(images, [log_depth, log_depth])  # called as the DepthNet: a list, D_rel first
     export_saved_model(network, root / "export", 32, 32)
+    from rmd_tf.export.deploy import export_fixed_size
+
+    for model_format in ("onnx", "tflite"):
+        export_fixed_size(network, root / model_format, 32, 32, model_format)
 
 
 def write_inputs(root: Path) -> None:

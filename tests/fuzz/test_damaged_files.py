@@ -9,7 +9,7 @@ offline, the way a user does, and asserts: the exit status is 1 (skipped and cou
 named in the tool's own lines (an exit 1 may name it in its output folder instead: rmd-evaluate's
 summary.json or per_image.csv, the preprocessing tools' report.json).
 
-The default suite runs the 17 cases of DEFAULT_CASES (a few seconds each); `-m slow` sweeps
+The default suite runs the 22 cases of DEFAULT_CASES (a few seconds each); `-m slow` sweeps
 every damage of every input. The tools run as `python -m <module>`, so PYTHONPATH picks the code tested.
 """
 
@@ -92,6 +92,17 @@ INPUTS = (
     Input("rmd-predict", "sparse/a.npy", ("--model=export", "--input=photos/a.png", "--output_dir=out",
                                           "--sparse_depth_file=sparse/a.npy"), damages=UNCHECKED,
           default=("truncated",)),
+    # ONNX and TFLite models (rmd_tf/export/runtime.py), and a manifest's views (--manifest).
+    Input("rmd-predict", "onnx/model.onnx", ("--model=onnx/model.onnx", "--input=photos/a.png", "--output_dir=out"),
+          default=("truncated", "random")),
+    Input("rmd-predict", "tflite/model.tflite", ("--model=tflite", "--input=photos/a.png", "--output_dir=out"),
+          default=("truncated", "random")),
+    Input("rmd-predict", "onnx/rmd_tf_export.json", ("--model=onnx", "--input=photos/a.png", "--output_dir=out"),
+          damages=JSON_TEXT, default=("random",)),
+    Input("rmd-predict", "data/manifest.json", ("--model=onnx", "--manifest=data/manifest.json", "--output_dir=out"),
+          damages=JSON_TEXT, default=("truncated",)),
+    Input("rmd-predict", "data/indoor_0/images/left.png", ("--model=onnx", "--manifest=data/manifest.json",
+                                                           "--output_dir=out"), default=("truncated",)),
     # Benchmark files (rmd_tf/evaluation/benchmarks/).
     Input("rmd-evaluate", "bench/nyu/splits.mat", evaluate("nyu"), default=("garbage_after_header", "wrong_type")),
     Input("rmd-evaluate", "bench/nyu/splits.mat", evaluate("nyu", "--skip_bad"), default=("garbage_after_header",)),
@@ -155,6 +166,11 @@ DEFAULT_CASES = frozenset({
     "rmd-predict:export/saved_model.pb:truncated",
     "rmd-predict:photos/b.jpg:truncated",
     "rmd-predict:sparse/a.npy:truncated",
+    "rmd-predict:onnx/model.onnx:truncated",
+    "rmd-predict:tflite/model.tflite:random",
+    "rmd-predict:onnx/rmd_tf_export.json:random",
+    "rmd-predict:data/manifest.json:truncated",
+    "rmd-predict:data/indoor_0/images/left.png:truncated",
     "rmd-evaluate:bench/nyu/splits.mat:garbage_after_header",
     "rmd-evaluate+skip_bad:bench/nyu/splits.mat:garbage_after_header",
     "rmd-evaluate:bench/make3d/Gridlaserdata/depth_sph_corr-op1.mat:garbage_after_header",
@@ -228,6 +244,8 @@ def test_a_damaged_file_is_refused_or_skipped_and_named(case, good_workspace, tm
     ("rmd-evaluate", ("--model=export", "--benchmark=folder,nyu,make3d,tum,kitti_eigen", "--data_dir=bench",
                       f"--tum_sequences={TUM_SEQUENCE}", "--output_dir=out")),
     ("rmd-predict", ("--model=export", "--input=photos", "--output_dir=out", "--depth_format=npy")),
+    ("rmd-predict", ("--model=onnx/model.onnx", "--manifest=data/manifest.json", "--output_dir=out", "--point_cloud")),
+    ("rmd-predict", ("--model=tflite", "--input=photos", "--output_dir=out")),
     pytest.param("rmd-export", ("--model_dir=run", "--output_dir=out"), marks=pytest.mark.slow),
     pytest.param("rmd-validate-manifest", ("--manifest=data/manifest.json", "--decode"), marks=pytest.mark.slow),
 ])
