@@ -128,6 +128,10 @@ def check_flags(argv) -> None:
         raise InputError(f"--video_fps={FLAGS.video_fps}: must be a finite number >= 0")
     if FLAGS.intrinsics:
         point_cloud.parse_intrinsics(FLAGS.intrinsics)
+    if FLAGS.depth_unit and not (FLAGS.depth_unit.strip() and FLAGS.depth_unit.isascii()
+                                 and FLAGS.depth_unit.isprintable()):
+        raise InputError(f"--depth_unit={FLAGS.depth_unit!r}: a short printable ASCII name such as m or mm "
+                         "(the colour bar's font has no other characters)")
     if not 0 < FLAGS.field_of_view < 180:
         raise InputError(f"--field_of_view={FLAGS.field_of_view}: must lie between 0 and 180 degrees")
     kind = model_kind(FLAGS.model)

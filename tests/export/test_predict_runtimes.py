@@ -189,10 +189,11 @@ def test_intrinsics_give_the_point_cloud_and_bad_ones_are_refused(models, photos
     v, u = np.mgrid[0:90, 0:120]
     np.testing.assert_allclose(points[:, 0], ((u - 50.5) / 100 * depth).ravel(), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(points[:, 1], ((v - 40) / 120 * depth).ravel(), rtol=1e-5, atol=1e-6)
-    for value in ("100,120,50", "0,1,2,3", "a,b,c,d"):
+    for flag in ("--intrinsics=100,120,50", "--intrinsics=0,1,2,3", "--intrinsics=a,b,c,d", "--depth_unit= ",
+                 "--depth_unit=µm", "--field_of_view=180"):
         result = predict(f"--model={models['tflite']}", f"--input={photos}", f"--output_dir={tmp_path / 'o'}",
-                         "--point_cloud", f"--intrinsics={value}")
-        assert result.returncode == 2 and "--intrinsics" in result.stderr, result.stderr[-2000:]
+                         "--point_cloud", flag)
+        assert result.returncode == 2 and flag.split("=")[0] in result.stderr, result.stderr[-2000:]
     assert not (tmp_path / "o").exists()
 
 
