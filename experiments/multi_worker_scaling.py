@@ -134,8 +134,8 @@ def all_reduce_only() -> None:
         sys.exit(f"an all-reduce worker failed:\n{outputs[0][1][-3000:]}\n{outputs[1][1][-3000:]}")
     seconds = json.loads(outputs[0][0].strip().splitlines()[-1])["seconds"]
     print(f"CPU: {cpu_line()}; one all-reduce of {FLAGS.values:,} float32 values ({FLAGS.values * 4 / 1e6:.0f} MB) "
-          f"between two workers on 127.0.0.1, one core each: median {statistics.median(seconds):.2f} s "
-          f"(each: {', '.join(f'{s:.2f}' for s in seconds)})")
+          f"between two workers on 127.0.0.1, one core each: median {statistics.median(seconds):.3g} s "
+          f"(each: {', '.join(f'{s:.3g}' for s in seconds)})")
 
 
 def main(argv) -> None:
