@@ -81,7 +81,7 @@ def tool_name() -> str:
     name = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "rmd_tf"
     spec = getattr(sys.modules.get("__main__"), "__spec__", None)
     if name.endswith(".py") and spec is not None:
-        return f"python -m {spec.name}"
+        return f"python -m {spec.name.removesuffix('.__main__')}"  # a package's __main__: its name
     return name
 
 
