@@ -145,6 +145,9 @@ def test_manifest_problems_are_refused_before_the_model_loads_or_skipped(models,
     result = predict(f"--model={models['onnx']}", f"--manifest={manifest}", f"--output_dir={tmp_path / 'o'}",
                      "--median_depth=3")
     assert result.returncode == 2 and "error: --median_depth: not with --manifest" in result.stderr
+    for flags in ([f"--manifest={manifest}", f"--input={manifest.parent}"], []):
+        result = predict(f"--model={models['onnx']}", *flags, f"--output_dir={tmp_path / 'o'}")
+        assert result.returncode == 2 and "give exactly one of --input" in result.stderr, result.stderr[-2000:]
     loaded = read_manifest(manifest)
     loaded.pairs[1].median_depth2 = -1.0
     bad = manifest.parent / "bad.json"
