@@ -40,7 +40,8 @@ from tensorflow.python.framework.convert_to_constants import convert_variables_t
 
 from rmd_tf.errors import InputError
 from rmd_tf.export.conversion import ONNX_OPSET, convert_in_child, save_network
-from rmd_tf.export.runtime import INPUT_NAME, MODEL_FILES, OUTPUT_NAME, FixedSizeDepth
+from rmd_tf.export import runtime
+from rmd_tf.export.runtime import INPUT_NAME, MODEL_FILES, OUTPUT_NAME
 from rmd_tf.export.saved_model import METADATA_FILE
 from rmd_tf.model import check_input_size
 from rmd_tf.model.scale import RELATIVE_DEPTH_LIMIT
@@ -180,3 +181,18 @@ def _check_conversion(exported: FixedSizeDepth, model: keras.Model) -> None:
             f"the {exported.format} conversion changed the network's output (max |ΔD_rel| = {difference:.3g}, "
             f"over {CONVERSION_TOLERANCE:g}); nothing was written"
         )
+
+
+class FixedSizeDepth(runtime.FixedSizeDepth):
+    """`rmd_tf.export.runtime.FixedSizeDepth` with its depth as tf.Tensors, as this class gave before
+    the runtime moved to numpy; `run_at_trained_size` stays numpy. Without TensorFlow, use the
+    runtime's class."""
+
+    def log_relative_depth(self, images) -> tf.Tensor:
+        return tf.constant(super().log_relative_depth(np.asarray(images, np.float32)))
+
+    def relative_depth(self, images) -> tf.Tensor:
+        return tf.constant(super().relative_depth(np.asarray(images, np.float32)))
+
+    def depth(self, images, median_depth) -> tf.Tensor:
+        return tf.constant(super().depth(np.asarray(images, np.float32), np.asarray(median_depth, np.float32)))

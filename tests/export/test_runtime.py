@@ -118,3 +118,12 @@ def test_a_missing_runtime_names_the_extra(exports, monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "ai_edge_litert", None)
     with pytest.raises(InputError, match=r'needs ai_edge_litert, not installed: pip install "\.\[litert\]"'):
         FixedSizeDepth(exports[1]["tflite"])
+
+
+def test_deploys_class_still_gives_tensors_and_the_runtimes_arrays(exports, rng):
+    """rmd_tf.export.deploy.FixedSizeDepth keeps its former API (tf.Tensor depth); the runtime's is numpy."""
+    folder = exports[1]["onnx"]
+    images = rng.random((1, 40, 50, 3), dtype=np.float32)
+    tensor, array = deploy.FixedSizeDepth(folder).depth(images, [2.0]), FixedSizeDepth(folder).depth(images, [2.0])
+    assert isinstance(tensor, tf.Tensor) and isinstance(array, np.ndarray)
+    np.testing.assert_array_equal(tensor.numpy(), array)

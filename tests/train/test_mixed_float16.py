@@ -314,8 +314,8 @@ def test_rmd_export_of_an_fp16_run_is_float32_with_the_fp16_models_depth(model_f
     else:
         assert not float16_tensors(folder / MODEL_FILES[model_format], model_format)
         depth = FixedSizeDepth(folder).relative_depth(images)
-    assert depth.dtype == np.float32
-    depth = np.asarray(depth)
+    assert depth.dtype == tf.float32
+    depth = depth.numpy()
     float32_network, _ = load_trained_model(run)
     assert max_relative_difference(depth, np.exp(float32_network(images, training=False)[0])) < FLOAT32_TOLERANCE
     fp16_depth = np.exp(fp16_network(images, training=False)[0].numpy())
