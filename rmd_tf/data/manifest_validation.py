@@ -69,6 +69,7 @@ def validate_manifest(
     decode: bool = False,
     min_size: tuple[int, int] | None = None,
     image_sample: int | None = None,
+    redundancy: bool = True,
 ) -> list[Problem]:
     """Checks every record and returns all problems found (empty when the manifest is valid).
 
@@ -84,6 +85,8 @@ def validate_manifest(
         image_sample: check at most this many distinct image files (`sampled_images`: spread
             evenly over the manifest, the same ones every time); None: every one. The values of
             every record are checked whatever this is.
+        redundancy: also report duplicated and degenerate pairs and views (`rmd_tf.data.pair_checks`),
+            which harm training; a tool that only reads the views (rmd-predict) leaves them out.
 
     Raises:
         InputError: when images are to be checked and no root is known.
@@ -117,7 +120,7 @@ def validate_manifest(
         scene = record.scene if isinstance(record.scene, str) else None
         problems += [Problem(index, scene, field, message) for field, message in found]
     problems += _views_problems(manifest.views, file_of, check_images, decode, min_size, checked)
-    return problems + _redundancy(manifest)
+    return problems + (_redundancy(manifest) if redundancy else [])
 
 
 def image_files(manifest: Manifest, root) -> list[Path | RemotePath]:

@@ -17,8 +17,7 @@ import numpy as np
 from absl import flags
 
 from rmd_tf.data.manifest import read_manifest
-from rmd_tf.data.manifest_validation import ManifestError, Problem
-from rmd_tf.data.value_checks import pair_value_problems, path_problem, view_value_problems
+from rmd_tf.data.manifest_validation import ManifestError, validate_manifest
 from rmd_tf.devkits.frames import IMAGE_SUFFIXES, image_files, is_video, read_bgr, video_frames, video_size
 from rmd_tf.errors import FormatError, InputError
 from rmd_tf.image_io import header_size, read_sparse_depth, require_complete_image
@@ -184,8 +183,9 @@ class ManifestView:
 def manifest_views(path: str | Path) -> list[ManifestView]:
     """Every distinct image of the manifest at `path` (its views, else its pairs' images), in file order.
 
-    Every record's values are checked as `rmd-validate-manifest` checks them (finite intrinsics
-    that fit the image, μ > 0, paths inside the manifest's folder); the images themselves are read
+    Every record's values are checked as `rmd-validate-manifest` checks them (`validate_manifest`:
+    finite intrinsics that fit the image, μ > 0, paths inside the manifest's folder; duplicated
+    pairs, which harm training only, are let through); the images themselves are read
     when predicted, and one missing, damaged or not of the record's size is reported and skipped.
 
     Raises:
@@ -193,28 +193,14 @@ def manifest_views(path: str | Path) -> list[ManifestView]:
             problems listed), or one image is given two different K or μ by two records.
     """
     manifest = read_manifest(path)
-    problems, entries = [], []
-    for index, record in enumerate(manifest.pairs):
-        found = pair_value_problems(record)
-        for number in ("1", "2"):
-            entries.append((f"pairs[{index}]", getattr(record, f"image{number}"), getattr(record, f"K{number}"),
-                            getattr(record, f"median_depth{number}"), record))
-            if problem := path_problem(getattr(record, f"image{number}")):
-                found.append((f"image{number}", problem))
-        problems += [Problem(index, record.scene, field, message) for field, message in found]
-    scene_counts: dict[str, int] = {}
-    for view in manifest.views:
-        scene_counts[view.scene] = scene_counts.get(view.scene, 0) + 1
-    seen: dict[str, int] = {}
-    for index, view in enumerate(manifest.views):
-        position = seen[view.scene] = seen.get(view.scene, -1) + 1
-        found = view_value_problems(view, position, scene_counts[view.scene])
-        if problem := path_problem(view.image):
-            found.append(("image", problem))
-        problems += [Problem(index, view.scene, field, message, "views") for field, message in found]
-        entries.append((f"views[{index}]", view.image, view.K, view.median_depth, view))
+    problems = validate_manifest(manifest, check_images=False, redundancy=False)
     if problems:
         raise ManifestError(problems, manifest.path)
+    entries = [(f"pairs[{index}]", getattr(record, f"image{number}"), getattr(record, f"K{number}"),
+                getattr(record, f"median_depth{number}"), record)
+               for index, record in enumerate(manifest.pairs) for number in ("1", "2")]
+    entries += [(f"views[{index}]", view.image, view.K, view.median_depth, view)
+                for index, view in enumerate(manifest.views)]
     views: dict[str, ManifestView] = {}
     root = Path(str(manifest.root))
     for where, image, K, median_depth, record in entries:
@@ -225,9 +211,7 @@ def manifest_views(path: str | Path) -> list[ManifestView]:
                                       and (first.height, first.width) == (view.height, view.width)):
             raise FormatError(f"{manifest.path}: {where} gives {image} another K, μ or size than an earlier record "
                               f"(μ {view.median_depth:g} vs {first.median_depth:g}): which is right is unknown")
-    if not views:
-        raise FormatError(f"{manifest.path}: no images (no pairs and no views)")
-    return list(views.values())
+    return list(views.values())  # not empty: a manifest without pairs is a problem above
 
 
 def manifest_frames(views: list[ManifestView]) -> Iterator[Frame]:
