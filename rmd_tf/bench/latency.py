@@ -133,18 +133,22 @@ def predict_commands(models: dict[str, Path], image: Path, output_dir: Path) -> 
 
 
 def export_models(model, folder: Path, height: int, width: int) -> tuple[dict[str, Path], dict[str, str]]:
-    """The SavedModel, and the ONNX and TFLite files whose converters are installed, of `model`.
+    """The SavedModel, and the ONNX and TFLite files whose converters and runtimes are installed, of `model`.
 
     Returns:
         variant -> model path (the .onnx / .tflite file itself, as a user passes it), and
         variant -> why it was left out.
     """
     from rmd_tf.export.deploy import MODEL_FILES, export_fixed_size  # noqa: PLC0415
+    from rmd_tf.export.runtime import runtime_available  # noqa: PLC0415
 
     models, missing = {"predict": export_saved_model(model, folder / "model", height, width)}, {}
     for name, (model_format, package) in EXPORT_VARIANTS.items():
         if package and importlib.util.find_spec(package) is None:
             missing[name] = f"{package} is not installed (pip install \".[onnx]\")"
+            continue
+        if problem := runtime_available(model_format):  # the check after the conversion runs the file
+            missing[name] = problem
             continue
         exported = export_fixed_size(model, folder / model_format, height, width, model_format)
         models[name] = exported / MODEL_FILES[model_format]

@@ -40,6 +40,7 @@ from absl import flags, logging
 
 from rmd_tf.cli import Stopped, run_app, stop_signals
 from rmd_tf.errors import FormatError, InputError, RmdError
+from rmd_tf.export.runtime import MODEL_FILES
 from rmd_tf.paths import as_path, is_url
 from rmd_tf.evaluation.benchmarks import (
     BENCHMARKS,
@@ -178,7 +179,7 @@ def model_fingerprint(model: Path, checkpoint: str) -> str:
     flags.json and every checkpoint index (each holds its tensors' checksums) under the folder, plus
     --checkpoint and its index. A new checkpoint in a run folder changes it, which is deliberate."""
     digest = hashlib.sha256(f"checkpoint={checkpoint}\n".encode())
-    files = [model / name for name in ("saved_model.pb", "fingerprint.pb", "flags.json", "model.onnx", "model.tflite")]
+    files = [model / name for name in ("saved_model.pb", "fingerprint.pb", "flags.json", *MODEL_FILES.values())]
     files += sorted(model.rglob("*.index")) if model.is_dir() else [model]  # a bare .onnx / .tflite file
     files += [as_path(f"{checkpoint}.index")] if checkpoint else []
     for path in files:
