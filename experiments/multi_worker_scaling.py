@@ -9,7 +9,14 @@ work is the same and the speed-up is the ratio of images per second.
     python experiments/multi_worker_scaling.py --work=/tmp/scaling
     python experiments/multi_worker_scaling.py --work=/tmp/scaling512 --height=256 --width=512
     python experiments/multi_worker_scaling.py --work=/tmp/scaling --rounds=1 --steps=6   # quick
+    python experiments/multi_worker_scaling.py --work=/tmp/scaling512 --height=256 --width=512 \
+        --batch_per_replica=6 --independent   # the paper's batch of 12 over two workers; the ceiling
     python experiments/multi_worker_scaling.py --all_reduce_only   # the gradients' all-reduce alone
+
+--independent adds two one-worker runs started together, one per core, which share nothing but the
+machine: their summed images/s over one worker's is the speed-up two workers would reach if
+communicating cost nothing (what running two jobs at once costs each of them, memory bandwidth and
+caches, is in it).
 
 --all_reduce_only times what every step of a two-worker run has to move: one all-reduce of as
 many float32 values as the network has trainable weights (32.6 million, 130 MB), between two
@@ -40,6 +47,8 @@ flags.DEFINE_integer("steps", 12, "Training steps per run (the first is left out
 flags.DEFINE_integer("batch_per_replica", 2, "Pairs per replica (the one-worker batch; two workers train twice it).")
 flags.DEFINE_integer("height", 128, "Training height.")
 flags.DEFINE_integer("width", 256, "Training width.")
+flags.DEFINE_bool("independent", False, "Also time two independent one-worker runs at once (one core each, no "
+                  "communication): the speed-up two workers would reach if communicating cost nothing.")
 flags.DEFINE_bool("all_reduce_only", False, "Time the gradients' all-reduce between two workers alone, no training.")
 flags.DEFINE_integer("repeats", 5, "--all_reduce_only: all-reduces timed (after one untimed).")
 flags.DEFINE_integer("values", 0, "--all_reduce_only: float32 values per all-reduce; 0: the network's trainable "
@@ -67,13 +76,23 @@ def _rate(stdout: str) -> float:
 
 
 def one_worker(manifest: Path, work: Path) -> float:
-    run = work / f"one_{time.time_ns()}"
-    done = subprocess.run(["taskset", "-c", "0", *_command(manifest, run, FLAGS.batch_per_replica, "default")],
-                          capture_output=True, text=True)
-    shutil.rmtree(run, ignore_errors=True)
-    if done.returncode:
-        sys.exit(f"one worker failed:\n{done.stderr[-3000:]}")
-    return _rate(done.stdout) * 2 * FLAGS.batch_per_replica  # two views per pair
+    return independent_workers(manifest, work, 1)
+
+
+def independent_workers(manifest: Path, work: Path, count: int) -> float:
+    """Images/s of `count` one-worker runs at once, one core each, summed."""
+    runs = [work / f"one_{time.time_ns()}_{core}" for core in range(count)]
+    processes = [subprocess.Popen(["taskset", "-c", str(core),
+                                   *_command(manifest, run, FLAGS.batch_per_replica, "default")],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for core, run in enumerate(runs)]
+    outputs = [p.communicate() for p in processes]
+    for run in runs:
+        shutil.rmtree(run, ignore_errors=True)
+    for process, (_, stderr) in zip(processes, outputs):
+        if process.returncode:
+            sys.exit(f"one worker failed:\n{stderr[-3000:]}")
+    return sum(_rate(stdout) for stdout, _ in outputs) * 2 * FLAGS.batch_per_replica  # two views per pair
 
 
 def two_workers(manifest: Path, work: Path) -> float:
@@ -154,16 +173,24 @@ def main(argv) -> None:
         write_stereo_dataset(work / "data", "indoor", list(range(8)), FLAGS.height, FLAGS.width)
     print(f"CPU: {cpu_line()}; {FLAGS.height}x{FLAGS.width}, {FLAGS.batch_per_replica} pair(s) per replica, "
           f"{FLAGS.steps} steps per run", flush=True)
-    print("| round | 1 worker, 1 core (img/s) | 2 workers, 1 core each (img/s) | speed-up |")
-    print("| --- | --- | --- | --- |")
-    ones, twos = [], []
+    extra = " 2 independent runs, 1 core each (img/s) | ceiling |" if FLAGS.independent else ""
+    print(f"| round | 1 worker, 1 core (img/s) | 2 workers, 1 core each (img/s) | speed-up |{extra}")
+    print("| --- | --- | --- | --- |" + (" --- | --- |" if FLAGS.independent else ""))
+    ones, twos, pairs = [], [], []
     for round_ in range(FLAGS.rounds):
         ones.append(one_worker(manifest, work))
         twos.append(two_workers(manifest, work))
-        print(f"| {round_ + 1} | {ones[-1]:.2f} | {twos[-1]:.2f} | {twos[-1] / ones[-1]:.2f}x |", flush=True)
-    print(f"| median | {statistics.median(ones):.2f} | {statistics.median(twos):.2f} | "
-          f"{statistics.median(twos) / statistics.median(ones):.2f}x |")
+        if FLAGS.independent:
+            pairs.append(independent_workers(manifest, work, 2))
+        print(_row(str(round_ + 1), ones[-1], twos[-1], pairs[-1:]), flush=True)
+    print(_row("median", statistics.median(ones), statistics.median(twos), [statistics.median(pairs)] if pairs else []))
 
+
+def _row(label: str, one: float, two: float, independent: list[float]) -> str:
+    row = f"| {label} | {one:.2f} | {two:.2f} | {two / one:.2f}x |"
+    if independent:
+        row += f" {independent[0]:.2f} | {independent[0] / one:.2f}x |"
+    return row
 
 if __name__ == "__main__":
     app.run(main)

@@ -26,7 +26,7 @@ import keras
 import tensorflow as tf
 from absl import app, flags
 
-from rmd_tf.bench.measure import random_batch
+from rmd_tf.bench.measure import network_pass, random_batch
 from rmd_tf.losses import LossConfig
 from rmd_tf.model import build_relative_depthnet
 from rmd_tf.train.components import build_optimizer
@@ -113,11 +113,7 @@ def main(argv):
     if "network" in FLAGS.parts:
         @tf.function(autograph=False)
         def network():
-            with tf.GradientTape() as tape:
-                outputs = model(images, training=True)
-                loss = tf.add_n([tf.reduce_mean(tf.cast(o, tf.float32)) for o in outputs])
-            gradients = tape.gradient(loss, model.trainable_variables)
-            return loss + tf.add_n([tf.reduce_sum(tf.cast(g, tf.float32)) for g in gradients]) * 0.0
+            return network_pass(model, images)
 
         results["network"] = median_seconds(lambda: network().numpy())
 

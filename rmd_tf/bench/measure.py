@@ -32,6 +32,16 @@ from rmd_tf.train.step import TrainStep
 
 
 # ------------------------------------------------------------ training step
+def network_pass(model: keras.Model, images: tf.Tensor) -> tf.Tensor:
+    """The network's forward and backward pass alone: the loss is the mean of its outputs, no
+    update. Returns the loss, with every gradient tied to it (times 0) so none is pruned."""
+    with tf.GradientTape() as tape:
+        outputs = model(images, training=True)
+        loss = tf.add_n([tf.reduce_mean(tf.cast(o, tf.float32)) for o in outputs])
+    gradients = tape.gradient(loss, model.trainable_variables)
+    return loss + tf.add_n([tf.reduce_sum(tf.cast(g, tf.float32)) for g in gradients]) * 0.0
+
+
 def random_batch(pairs: int, height: int, width: int) -> dict:
     """A fixed random training batch for `rmd_tf.train.step.TrainStep` (keys: its docstring).
 

@@ -54,13 +54,17 @@ def test_the_fused_layer_matches_keras(policy, training):
         np.testing.assert_allclose(fused_values[5], 0.9 * 4.0 + 0.1 * batch_variance, rtol=1e-4)
 
 
-def test_synchronized_statistics_fall_back_to_keras():
+def test_synchronized_layer_on_one_replica_is_the_fused_layer():
+    """With one replica the global statistics are the local ones: the fused training kernel, no
+    all-reduce (several replicas: tests/train/test_collectives.py); masks fall back to Keras."""
     layer = FusedBatchNormalization(synchronized=True)
     x = tf.random.normal([2, 4, 4, 8], seed=3)
-    assert not layer._fusable(x, None)
-    assert FusedBatchNormalization()._fusable(x, None)
+    assert layer._fusable(x, None)
+    assert not layer._fusable(x, tf.ones([2, 4, 4]))
     assert not FusedBatchNormalization()._fusable(tf.zeros([2, 8]), None)
     np.testing.assert_allclose(layer(x, training=True), keras.layers.BatchNormalization()(x, training=True), atol=1e-5)
+    np.testing.assert_allclose(layer.moving_variance.numpy(), 0.99 + 0.01 * np.var(x.numpy(), axis=(0, 1, 2)),
+                               rtol=1e-5)
 
 
 def test_the_networks_with_either_layer_compute_the_same_and_share_checkpoints(tmp_path):

@@ -7,7 +7,8 @@ between machines (`CollectiveAllReduce`, here inside one process), so that the t
 hold the same collective ops as a multi-worker run's. Prints one JSON line:
 
 - the synchronised batch norm against Keras' own synchronised layer on the same two replicas'
-  inputs: outputs, gradients and moving statistics (largest absolute differences);
+  inputs: outputs, gradients and moving statistics (largest absolute differences), in float32
+  and in mixed_bfloat16;
 - one training step of the small conv net of training_helpers under this strategy against the
   default strategy on the whole batch: losses and the relative difference of the updates. The
   loss is a cheap stand-in (tracing the paper's loss takes 25 s per replica here, and what is
@@ -47,14 +48,16 @@ def collective_strategy() -> tf.distribute.MirroredStrategy:
     return tf.distribute.MirroredStrategy(DEVICES, cross_device_ops=CollectiveAllReduce(DEVICES, len(DEVICES), options))
 
 
-def batch_norm_differences(strategy) -> dict:
-    """Our synchronised layer and Keras' on the same per-replica inputs, forward and backward."""
+def batch_norm_differences(strategy, dtype: str = "float32") -> dict:
+    """Our synchronised layer and Keras' on the same per-replica inputs, forward and backward;
+    `dtype` the layers' dtype policy (mixed_bfloat16: bfloat16 inputs and outputs)."""
     rng = np.random.default_rng(2)
-    inputs = [tf.constant(rng.normal(3.0, 2.0, (2, 5, 6, 4)), tf.float32) for _ in DEVICES]
+    compute = tf.bfloat16 if dtype == "mixed_bfloat16" else tf.float32
+    inputs = [tf.cast(rng.normal(3.0, 2.0, (2, 5, 6, 4)), compute) for _ in DEVICES]
     weights = tf.constant(rng.normal(size=(1, 5, 6, 4)), tf.float32)
     with strategy.scope():
-        ours = FusedBatchNormalization(synchronized=True)
-        keras_layer = keras.layers.BatchNormalization(synchronized=True)
+        ours = FusedBatchNormalization(synchronized=True, dtype=dtype)
+        keras_layer = keras.layers.BatchNormalization(synchronized=True, dtype=dtype)
         for layer in (ours, keras_layer):
             layer.build((None, 5, 6, 4))
             layer.gamma.assign(tf.constant([0.5, 1.0, 1.5, 2.0]))
@@ -67,7 +70,7 @@ def batch_norm_differences(strategy) -> dict:
         with tf.GradientTape() as tape:
             tape.watch(x)
             y = layer(x, training=True)
-            loss = tf.reduce_sum(y * weights)
+            loss = tf.reduce_sum(tf.cast(y, tf.float32) * weights)
         return (y, *tape.gradient(loss, [x, layer.gamma, layer.beta]))
 
     @tf.function
@@ -77,7 +80,7 @@ def batch_norm_differences(strategy) -> dict:
     results = [[strategy.experimental_local_results(v) for v in run(layer)] for layer in (ours, keras_layer)]
     differences = {}
     for name, a, b in zip(("output", "input_gradient", "gamma_gradient", "beta_gradient"), *results):
-        differences[name] = max(float(np.max(np.abs(x.numpy() - y.numpy()))) for x, y in zip(a, b))
+        differences[name] = max(float(np.max(np.abs(_numpy(x) - _numpy(y)))) for x, y in zip(a, b))
     for name in ("moving_mean", "moving_variance"):
         differences[name] = float(np.max(np.abs(getattr(ours, name).numpy() - getattr(keras_layer, name).numpy())))
     # The global statistics: the layer on the two halves equals one layer on the whole batch.
@@ -85,10 +88,14 @@ def batch_norm_differences(strategy) -> dict:
     whole.build((None, 5, 6, 4))
     whole.gamma.assign(ours.gamma.numpy())
     whole.beta.assign(ours.beta.numpy())
-    expected = whole(tf.concat(inputs, 0), training=True).numpy()
-    got = np.concatenate([v.numpy() for v in results[0][0]])
+    expected = whole(tf.cast(tf.concat(inputs, 0), tf.float32), training=True).numpy()
+    got = np.concatenate([_numpy(v) for v in results[0][0]])
     differences["output_vs_whole_batch"] = float(np.max(np.abs(expected - got)))
     return differences
+
+
+def _numpy(tensor) -> np.ndarray:
+    return tf.cast(tensor, tf.float32).numpy()
 
 
 def stand_in_loss(batch, outputs, config, compiled=None) -> LossOutput:
@@ -130,6 +137,7 @@ def one_step(strategy):
 
 strategy = collective_strategy()
 differences = batch_norm_differences(strategy)
+bfloat16_differences = batch_norm_differences(strategy, "mixed_bfloat16")
 default_loss, default_update, _, _, _ = one_step(tf.distribute.get_strategy())
 collective_loss, collective_update, ops, layers, weights = one_step(strategy)
 largest = max(float(np.max(np.abs(u))) for u in default_update)
@@ -137,6 +145,7 @@ difference = max(float(np.max(np.abs(a - b))) for a, b in zip(default_update, co
 print(json.dumps({
     "replicas": strategy.num_replicas_in_sync,
     "batch_norm": differences,
+    "batch_norm_bfloat16": bfloat16_differences,
     "default_loss": default_loss,
     "collective_loss": collective_loss,
     "relative_update_difference": difference,

@@ -22,13 +22,34 @@ def result() -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def test_synchronized_batch_norm_is_keras_bit_for_bit(result):
-    """One all-reduce per layer instead of Keras' three: the same outputs, gradients and statistics."""
+def test_synchronized_batch_norm_is_keras_synchronized_layer(result):
+    """The fused kernels with one all-reduce each way, against Keras' layer with three forward and
+    two backward: the statistics bit for bit (the same formula and order), the outputs and the
+    gradients to float32 rounding (the kernels order their sums otherwise: measured ~5e-6 on a
+    gamma gradient summing 60 terms of a few units; dropping the gradient's path through the
+    global statistics would be off by ~1)."""
     differences = result["batch_norm"]
-    for name in ("output", "input_gradient", "gamma_gradient", "beta_gradient", "moving_mean", "moving_variance"):
+    for name in ("moving_mean", "moving_variance"):
         assert differences[name] == 0.0, name
+    for name in ("output", "input_gradient"):
+        assert differences[name] < 1e-5, name
+    for name in ("gamma_gradient", "beta_gradient"):
+        assert differences[name] < 5e-5, name
     # and the statistics are the whole batch's: float32 rounding of E[x^2] - E[x]^2 at mean 3, std 2
     assert differences["output_vs_whole_batch"] < 2e-5
+
+
+def test_synchronized_batch_norm_in_bfloat16_is_keras_synchronized_layer(result):
+    """mixed_bfloat16: bfloat16 activations in and out, float32 statistics; within one bfloat16
+    step of Keras' layer (values up to ~4: a step is 2^-7 to 2^-5)."""
+    differences = result["batch_norm_bfloat16"]
+    for name in ("moving_mean", "moving_variance"):
+        assert differences[name] == 0.0, name
+    for name in ("output", "input_gradient"):
+        assert differences[name] <= 2.0 ** -5, name
+    for name in ("gamma_gradient", "beta_gradient"):
+        assert differences[name] < 1e-3, name
+    assert differences["output_vs_whole_batch"] <= 2.0 ** -5
 
 
 def test_the_step_makes_one_all_reduce_per_batch_norm_layer_each_way_and_one_for_the_rest(result):
