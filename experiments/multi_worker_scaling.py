@@ -176,14 +176,15 @@ def main(argv) -> None:
     extra = " 2 independent runs, 1 core each (img/s) | ceiling |" if FLAGS.independent else ""
     print(f"| round | 1 worker, 1 core (img/s) | 2 workers, 1 core each (img/s) | speed-up |{extra}")
     print("| --- | --- | --- | --- |" + (" --- | --- |" if FLAGS.independent else ""))
-    ones, twos, pairs = [], [], []
+    ones, twos, unconnected = [], [], []
     for round_ in range(FLAGS.rounds):
         ones.append(one_worker(manifest, work))
         twos.append(two_workers(manifest, work))
         if FLAGS.independent:
-            pairs.append(independent_workers(manifest, work, 2))
-        print(_row(str(round_ + 1), ones[-1], twos[-1], pairs[-1:]), flush=True)
-    print(_row("median", statistics.median(ones), statistics.median(twos), [statistics.median(pairs)] if pairs else []))
+            unconnected.append(independent_workers(manifest, work, 2))
+        print(_row(str(round_ + 1), ones[-1], twos[-1], unconnected[-1:]), flush=True)
+    print(_row("median", statistics.median(ones), statistics.median(twos),
+               [statistics.median(unconnected)] if unconnected else []))
 
 
 def _row(label: str, one: float, two: float, independent: list[float]) -> str:
@@ -191,6 +192,7 @@ def _row(label: str, one: float, two: float, independent: list[float]) -> str:
     if independent:
         row += f" {independent[0]:.2f} | {independent[0] / one:.2f}x |"
     return row
+
 
 if __name__ == "__main__":
     app.run(main)
