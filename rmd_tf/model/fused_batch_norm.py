@@ -19,7 +19,7 @@ of squares over the global count) from one all-reduce per layer where Keras make
 sum, the sum of squares and the count travel in one tensor); the kernel normalises with them;
 the backward pass is the fused gradient kernel with the statistics held fixed, plus the term
 through the global statistics, from one more all-reduce per layer (the sums of the output
-gradient and of its product with the normalised input, and the count). Keras' synchronized
+gradient and of its product with the normalised input; the count is the forward's). Keras' synchronized
 layer runs its ~10 forward and ~20 backward element-wise ops on every activation and makes two
 all-reduces backward; around the same packed all-reduces those ops made the network's forward
 and backward pass about 7% slower on this project's 2-core CPU, where the fused synchronised
@@ -64,9 +64,9 @@ class FusedBatchNormalization(keras.layers.BatchNormalization):
         offset = tf.cast(self.beta, tf.float32) if self.center else tf.zeros([channels], tf.float32)
         context = _synchronizing_context(self)
         if training and self.trainable and context is not None:
-            mean, variance = synchronized_moments(inputs, [0, 1, 2], context)
+            mean, variance, count = _global_moments(inputs, [0, 1, 2], context)
             self._update_moving_statistics(mean, variance)
-            outputs = synchronized_normalization(inputs, scale, offset, mean, variance, self.epsilon, context)
+            outputs = synchronized_normalization(inputs, scale, offset, mean, variance, count, self.epsilon, context)
         elif training and self.trainable:
             empty = tf.constant([], tf.float32)
             outputs, mean, variance, *_ = tf.raw_ops.FusedBatchNormV3(
@@ -111,6 +111,11 @@ def synchronized_moments(inputs: tf.Tensor, axes, context: tf.distribute.Replica
     Keras' formula and order of operations (E[x^2] - E[x]^2 from the summed sums, the count
     summed as well), so the statistics equal Keras' synchronized ones bit for bit.
     """
+    return _global_moments(inputs, axes, context)[:2]
+
+
+def _global_moments(inputs: tf.Tensor, axes, context: tf.distribute.ReplicaContext):
+    """`synchronized_moments` and the global batch's count (the values per channel)."""
     axes = list(axes)
     inputs = tf.cast(inputs, tf.float32)  # Keras' layer has cast already; statistics in float32 as Keras
     local_sum = tf.reduce_sum(inputs, axis=axes, keepdims=True)
@@ -127,13 +132,14 @@ def synchronized_moments(inputs: tf.Tensor, axes, context: tf.distribute.Replica
     mean = tf.math.divide_no_nan(y_sum, count_sum)
     y_squared_mean = tf.math.divide_no_nan(y_squared_sum, count_sum)
     variance = tf.maximum(y_squared_mean - tf.square(mean), 0.0)
-    return tf.squeeze(mean, axes), tf.squeeze(variance, axes)
+    return tf.squeeze(mean, axes), tf.squeeze(variance, axes), count_sum
 
 
 def synchronized_normalization(inputs: tf.Tensor, scale: tf.Tensor, offset: tf.Tensor, mean: tf.Tensor,
-                               variance: tf.Tensor, epsilon: float, context: tf.distribute.ReplicaContext) -> tf.Tensor:
-    """scale * (inputs - mean) / sqrt(variance + epsilon) + offset in the fused kernel, where `mean`
-    and `variance` are the global batch's (`synchronized_moments` of `inputs`), with the gradient
+                               variance: tf.Tensor, count: tf.Tensor, epsilon: float,
+                               context: tf.distribute.ReplicaContext) -> tf.Tensor:
+    """scale * (inputs - mean) / sqrt(variance + epsilon) + offset in the fused kernel, where `mean`,
+    `variance` and `count` are the global batch's (`_global_moments` of `inputs`), with the gradient
     of synchronized batch norm: the gradients of scale and offset are this replica's (the step's
     gradient all-reduce sums them), and the input's gradient includes the path through the global
     statistics. With x̂ = (x - mean) / σ, k = scale / σ, N the global count and the sums Σ over
@@ -142,7 +148,7 @@ def synchronized_normalization(inputs: tf.Tensor, scale: tf.Tensor, offset: tf.T
         dx = k * dy - k * Σdy / N - k * x̂ * Σ(dy * x̂) / N
 
     The fused gradient kernel with the statistics held fixed (is_training=False) gives k * dy and
-    this replica's Σdy and Σ(dy * x̂); one all-reduce sums those two with the count; the other two
+    this replica's Σdy and Σ(dy * x̂); one all-reduce sums those two; the other two
     terms are one multiply-add per activation, a + b * x for per-channel a and b. Nothing flows
     back into `mean` and `variance` (the formula holds their part), so the statistics' own
     all-reduce has no gradient all-reduce of its own.
@@ -160,15 +166,12 @@ def synchronized_normalization(inputs: tf.Tensor, scale: tf.Tensor, offset: tf.T
                 y_backprop=dy, x=x, scale=scale, reserve_space_1=mean, reserve_space_2=variance,
                 reserve_space_3=reserve, epsilon=epsilon, data_format="NHWC", is_training=False,
             )
-            count = tf.cast(tf.reduce_prod(tf.shape(x)[:3]), tf.float32)
-            packed = context.all_reduce(tf.distribute.ReduceOp.SUM,
-                                        tf.concat([offset_gradient, scale_gradient, tf.reshape(count, [1])], 0))
-            channels = tf.size(offset_gradient)
-            dy_sum, dy_normalized_sum, total = packed[:channels], packed[channels:2 * channels], packed[2 * channels]
+            packed = context.all_reduce(tf.distribute.ReduceOp.SUM, tf.concat([offset_gradient, scale_gradient], 0))
+            dy_sum, dy_normalized_sum = tf.split(packed, 2)
             inverse = tf.math.rsqrt(variance + epsilon)
             k = scale * inverse
-            b = -k * inverse * tf.math.divide_no_nan(dy_normalized_sum, total)
-            a = -k * tf.math.divide_no_nan(dy_sum, total) - b * mean
+            b = -k * inverse * tf.math.divide_no_nan(dy_normalized_sum, count)
+            a = -k * tf.math.divide_no_nan(dy_sum, count) - b * mean
             dx = tf.cast(fixed, tf.float32) + tf.cast(x, tf.float32) * b + a
             return tf.cast(dx, x.dtype), scale_gradient, offset_gradient, None, None
 
